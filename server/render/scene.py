@@ -1,0 +1,247 @@
+"""The scene document of ../shared/FIELD.md as typed, validated models.
+
+A :class:`Scene` is what every renderer (the OpenCL grid and marching methods, the numpy
+reference) takes. Validation errors name the offending field (pydantic's ``loc``) and the limit.
+Render settings (quality knobs, method, channels) live in :class:`RenderSettings`, which has
+defaults that give a good image of the minimal FIELD.md document.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import Enum
+from typing import Annotated, ClassVar, Literal
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    field_validator,
+    model_validator,
+)
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+
+#: Largest |coordinate| accepted (FIELD.md section 1 promises accuracy up to 1e7).
+MAX_COORD = 1.0e8
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Falloff(str, Enum):
+    """The kernel k(q) of FIELD.md section 2, with q = |p - v|^2 / R^2."""
+
+    linear = "linear"
+    soft = "soft"
+    wyvill = "wyvill"
+    blinn = "blinn"
+    inverse_square = "inverse_square"
+
+    @property
+    def compact(self) -> bool:
+        """True when k(q) = 0 for q >= 1."""
+        return self in (Falloff.linear, Falloff.soft, Falloff.wyvill)
+
+
+class Channel(str, Enum):
+    """Optional output channel groups (R, G, B, A, Z are always written)."""
+
+    N = "N"  # world-space outward unit normal: N.X, N.Y, N.Z
+    P = "P"  # world-space hit position: P.X, P.Y, P.Z
+    T = "T"  # ray distance t along the unit direction (single channel "T")
+    cost = "cost"  # number of field or interpolant evaluations for the pixel
+
+
+def _check_vec(v: Vec3, what: str) -> Vec3:
+    if max(abs(c) for c in v) > MAX_COORD:
+        raise ValueError(f"{what} coordinates must satisfy |x| <= {MAX_COORD:g}")
+    return v
+
+
+class Mesh(_Model):
+    """The base mesh: vertices with a support radius and a strength each (or one for all)."""
+
+    vertices: list[Vec3] = Field(min_length=1, description="vertex positions, world units")
+    radius: Annotated[float, Field(gt=0, allow_inf_nan=False)] | list[
+        Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    ] = Field(description="support radius R > 0, one number or one per vertex")
+    strength: FiniteFloat | list[FiniteFloat] = Field(
+        default=1.0, description="strength s (any sign), one number or one per vertex"
+    )
+
+    @field_validator("vertices")
+    @classmethod
+    def _vertices_in_range(cls, v: list[Vec3]) -> list[Vec3]:
+        arr = np.asarray(v, dtype=np.float64)
+        if np.abs(arr).max() > MAX_COORD:
+            raise ValueError(f"vertex coordinates must satisfy |x| <= {MAX_COORD:g}")
+        return v
+
+    @model_validator(mode="after")
+    def _per_vertex_lengths(self) -> Mesh:
+        n = len(self.vertices)
+        for name in ("radius", "strength"):
+            val = getattr(self, name)
+            if isinstance(val, list) and len(val) != n:
+                raise ValueError(
+                    f"{name} has {len(val)} values but the mesh has {n} vertices; "
+                    "give one number or one per vertex"
+                )
+        return self
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(positions (N,3), radii (N,), strengths (N,)) as float64 arrays."""
+        pos = np.asarray(self.vertices, dtype=np.float64).reshape(-1, 3)
+        n = pos.shape[0]
+        rad = np.broadcast_to(np.asarray(self.radius, dtype=np.float64), (n,)).copy()
+        st = np.broadcast_to(np.asarray(self.strength, dtype=np.float64), (n,)).copy()
+        return pos, rad, st
+
+
+class Noise(_Model):
+    """fBm of Perlin's improved noise multiplied into the density (FIELD.md section 3)."""
+
+    amplitude: Annotated[float, Field(ge=0, le=1e3, allow_inf_nan=False)]
+    frequency: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
+    octaves: Annotated[int, Field(ge=1, le=12)] = 1
+    lacunarity: Annotated[float, Field(gt=0, le=16, allow_inf_nan=False)] = 2.0
+    gain: Annotated[float, Field(ge=0, le=4, allow_inf_nan=False)] = 0.5
+    offset: Vec3 = (0.0, 0.0, 0.0)
+
+    #: |perlin(p)| <= PERLIN_BOUND for improved noise (the true maximum is 1.0 in theory and
+    #: about 0.97 in practice; the bound is kept loose so culling stays conservative).
+    PERLIN_BOUND: ClassVar[float] = 1.05
+
+    def fbm_bound(self) -> float:
+        """An upper bound on |fbm(p)| over all p."""
+        return self.PERLIN_BOUND * sum(self.gain**o for o in range(self.octaves))
+
+    def factor_range(self) -> tuple[float, float]:
+        """Bounds (lo, hi) on the noise factor 1 + a * fbm(p)."""
+        b = self.amplitude * self.fbm_bound()
+        return 1.0 - b, 1.0 + b
+
+
+class FieldSpec(_Model):
+    """The density field: one falloff for all vertices, a threshold, optional noise."""
+
+    falloff: Falloff
+    threshold: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    sharpness: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)] = Field(
+        default=4.0, description="Blinn's b in exp(-b q); used by the blinn falloff only"
+    )
+    noise: Noise | None = None
+
+
+class Camera(_Model):
+    """Pinhole camera of FIELD.md section 5."""
+
+    position: Vec3
+    look_at: Vec3
+    up: Vec3 = (0.0, 1.0, 0.0)
+    fov_y_deg: Annotated[float, Field(gt=0, lt=180, allow_inf_nan=False)]
+    width: Annotated[int, Field(ge=1, le=65536)]
+    height: Annotated[int, Field(ge=1, le=65536)]
+    near: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    far: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+
+    @model_validator(mode="after")
+    def _geometry(self) -> Camera:
+        _check_vec(self.position, "camera.position")
+        _check_vec(self.look_at, "camera.look_at")
+        f = np.subtract(self.look_at, self.position)
+        if np.linalg.norm(f) <= 1e-12 * max(1.0, np.abs(self.position).max()):
+            raise ValueError("camera.look_at must differ from camera.position")
+        up = np.asarray(self.up, dtype=np.float64)
+        if np.linalg.norm(up) == 0:
+            raise ValueError("camera.up must be a non-zero vector")
+        fn = f / np.linalg.norm(f)
+        un = up / np.linalg.norm(up)
+        if np.linalg.norm(np.cross(fn, un)) < 1e-9:
+            raise ValueError("camera.up must not be parallel to the view direction")
+        if self.far is not None and self.far <= self.near:
+            raise ValueError("camera.far must be greater than camera.near")
+        return self
+
+    def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The orthonormal (f, r, u) of FIELD.md section 5, float64."""
+        f = np.subtract(self.look_at, self.position).astype(np.float64)
+        f /= np.linalg.norm(f)
+        r = np.cross(f, np.asarray(self.up, dtype=np.float64))
+        r /= np.linalg.norm(r)
+        u = np.cross(r, f)
+        return f, r, u
+
+    def ray_directions(self) -> np.ndarray:
+        """Unit ray directions (H, W, 3) float64 for every pixel centre, row 0 at the top."""
+        f, r, u = self.basis()
+        w, h = self.width, self.height
+        tan_half = math.tan(math.radians(self.fov_y_deg) / 2.0)
+        x = (2.0 * (np.arange(w) + 0.5) / w - 1.0) * tan_half * w / h
+        y = (1.0 - 2.0 * (np.arange(h) + 0.5) / h) * tan_half
+        d = f[None, None, :] + x[None, :, None] * r[None, None, :] + y[:, None, None] * u
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+class GridSettings(_Model):
+    """Quality knobs of the grid method (the 2005 note's method)."""
+
+    resolution: Annotated[int, Field(ge=4, le=4096)] = Field(
+        default=160, description="cells along the longest axis of the surface's bounding box"
+    )
+    substeps: Annotated[int, Field(ge=1, le=64)] = Field(
+        default=4, description="samples of the trilinear interpolant per cell crossed"
+    )
+
+
+class MarchSettings(_Model):
+    """Quality knobs of the plain ray-marching baseline."""
+
+    steps: Annotated[int, Field(ge=4, le=65536)] = Field(
+        default=640,
+        description="fixed steps across the longest axis of the surface's bounding box "
+        "(step = longest extent / steps)",
+    )
+
+
+class RenderSettings(_Model):
+    """How to render: method, quality and output channels."""
+
+    method: Literal["grid", "march"] = "grid"
+    grid: GridSettings = GridSettings()
+    march: MarchSettings = MarchSettings()
+    bisect_iters: Annotated[int, Field(ge=0, le=60)] = Field(
+        default=10, description="bisection steps on a bracketed sign change"
+    )
+    refine_iters: Annotated[int, Field(ge=0, le=32)] = Field(
+        default=4,
+        description="grid method: regula-falsi steps on the true field F inside the bracket "
+        "found on the interpolant (0: keep the interpolant's root)",
+    )
+    tail_cutoff: Annotated[float, Field(gt=0, le=1e-2, allow_inf_nan=False)] = Field(
+        default=1e-9,
+        description="blinn and inverse_square: a vertex's term is dropped where it is below "
+        "tail_cutoff * threshold",
+    )
+    channels: list[Channel] = Field(default_factory=list)
+    z_background: FiniteFloat = Field(
+        default=1.0e10, description="Z written where A = 0 (finite, so no Inf reaches a file)"
+    )
+
+    @field_validator("channels")
+    @classmethod
+    def _unique(cls, v: list[Channel]) -> list[Channel]:
+        return sorted(set(v), key=lambda c: c.value)
+
+
+class Scene(_Model):
+    """A whole render request: mesh, field, camera and render settings."""
+
+    mesh: Mesh
+    field: FieldSpec
+    camera: Camera
+    render: RenderSettings = RenderSettings()
