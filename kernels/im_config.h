@@ -1,1 +1,71 @@
-// placeholder
+/* isomarch kernel configuration: every compile-time knob, its default and its guard.
+ *
+ * The host (isomarch.server.render.program) turns a frozen KernelSpec into -D defines; only facts
+ * that select code are here. Everything that varies per frame (positions, radii, camera, grid
+ * size, threshold, noise parameters) is a kernel argument, so one binary serves a whole animation.
+ */
+#ifndef IM_CONFIG_H
+#define IM_CONFIG_H
+
+/* Falloff k(q) of FIELD.md section 2. */
+#define IM_FALLOFF_LINEAR 0
+#define IM_FALLOFF_SOFT 1
+#define IM_FALLOFF_WYVILL 2
+#define IM_FALLOFF_BLINN 3
+#define IM_FALLOFF_INVERSE_SQUARE 4
+#ifndef IM_FALLOFF
+#define IM_FALLOFF IM_FALLOFF_SOFT
+#endif
+#if IM_FALLOFF < 0 || IM_FALLOFF > 4
+#error "IM_FALLOFF must be one of IM_FALLOFF_* (0..4)"
+#endif
+#define IM_COMPACT (IM_FALLOFF <= IM_FALLOFF_WYVILL)
+
+/* 1: the density is multiplied by (1 + a * fbm(p)); 0: no noise code is compiled at all. */
+#ifndef IM_NOISE
+#define IM_NOISE 0
+#endif
+#if IM_NOISE != 0 && IM_NOISE != 1
+#error "IM_NOISE must be 0 or 1"
+#endif
+
+/* Method: 0 = the grid (DDA over cached corner densities), 1 = plain ray marching of F. */
+#define IM_METHOD_GRID 0
+#define IM_METHOD_MARCH 1
+#ifndef IM_METHOD
+#define IM_METHOD IM_METHOD_GRID
+#endif
+#if IM_METHOD != IM_METHOD_GRID && IM_METHOD != IM_METHOD_MARCH
+#error "IM_METHOD must be IM_METHOD_GRID (0) or IM_METHOD_MARCH (1)"
+#endif
+
+/* Optional output channels; each adds one output buffer argument to the render kernel. */
+#ifndef IM_WANT_N
+#define IM_WANT_N 0
+#endif
+#ifndef IM_WANT_P
+#define IM_WANT_P 0
+#endif
+#ifndef IM_WANT_T
+#define IM_WANT_T 0
+#endif
+#ifndef IM_WANT_COST
+#define IM_WANT_COST 0
+#endif
+#if (IM_WANT_N | IM_WANT_P | IM_WANT_T | IM_WANT_COST) & ~1
+#error "IM_WANT_* must be 0 or 1"
+#endif
+
+/* Cells along each edge of a brick, the unit of grid storage. */
+#ifndef IM_BRICK
+#define IM_BRICK 8
+#endif
+#if IM_BRICK < 2 || IM_BRICK > 16
+#error "IM_BRICK must be in [2, 16]"
+#endif
+#define IM_BRICK_CORNERS ((IM_BRICK + 1) * (IM_BRICK + 1) * (IM_BRICK + 1))
+
+/* The singular floor of inverse_square: k(q) = 1 / max(q, IM_Q_FLOOR) (FIELD.md). */
+#define IM_Q_FLOOR 1e-12f
+
+#endif

@@ -1,0 +1,38 @@
+/* Grid preparation: conservative bounds of D over bricks (the front's test), corner densities of
+ * the bricks the front kept, and the alive test of each brick. */
+
+/* Bounds (lo, hi) of D over the box [blo, bhi]. Each term is bounded by k at the nearest and
+ * the farthest point of the box (k decreases in q); negative strengths swap the roles. */
+inline float2 im_box_bounds(const im_field_t *fld, int bin, float3 blo, float3 bhi)
+{
+    float lo = 0.0f, hi = 0.0f;
+    int end = fld->bin_start[bin + 1];
+    for (int i = fld->bin_start[bin]; i < end; ++i) {
+        float4 v = fld->vtx[i];
+        float2 sq = fld->vsq[i];
+        float3 en = fmax(fmax(blo - v.xyz, v.xyz - bhi), (float3)(0.0f));
+        float qn = dot(en, en) * v.w;
+        if (qn >= sq.y)
+            continue;
+        float3 ef = fmax(fabs(v.xyz - blo), fabs(v.xyz - bhi));
+        float qf = dot(ef, ef) * v.w;
+        float kn = im_k(qn, fld->sharpness);
+        float kf = qf < sq.y ? im_k(qf, fld->sharpness) : 0.0f;
+        if (sq.x >= 0.0f) { hi += sq.x * kn; lo += sq.x * kf; }
+        else              { hi += sq.x * kf; lo += sq.x * kn; }
+    }
+    return (float2)(lo, hi);
+}
+
+/* F = D * N with N in [nlo, nhi]: the front's verdict on one brick.
+ * 0: F < T everywhere (closed); 1: F > T everywhere (interior, nothing stored);
+ * 2: the surface may cross it. A relative slack of 1e-4 absorbs float32 rounding. */
+inline uchar im_classify(float2 d, float nlo, float nhi, float threshold)
+{
+    float a = d.x * nlo, b = d.x * nhi, c = d.y * nlo, e = d.y * nhi;
+    float flo = fmin(fmin(a, b), fmin(c, e)), fhi = fmax(fmax(a, b), fmax(c, e));
+    float slack = 1e-4f * threshold + 1e-6f * (fabs(flo) + fabs(fhi));
+    if (fhi < threshold - slack) return 0;
+    if (flo > threshold + slack) return 1;
+    return 2;
+}

@@ -1,0 +1,88 @@
+/* Root finding along a ray: bracketing by sign of (value - T), bisection on the grid's trilinear
+ * interpolant, Illinois regula falsi on the true field F, and the default shading. */
+
+inline float3 im_at(im_ray_t r, float t) { return r.o + r.d * t; }
+
+/* g(t) = F(o + t d) - T on the true field. */
+inline float im_g(const im_field_t *fld, im_ray_t r, float t)
+{
+    return im_field(fld, im_at(r, t)) - fld->threshold;
+}
+
+/* Trilinear interpolation of the 8 corner values c (x fastest) at u in [0,1]^3. */
+inline float im_trilerp(const float c[8], float3 u)
+{
+    float x00 = mix(c[0], c[1], u.x), x10 = mix(c[2], c[3], u.x);
+    float x01 = mix(c[4], c[5], u.x), x11 = mix(c[6], c[7], u.x);
+    return mix(mix(x00, x10, u.y), mix(x01, x11, u.y), u.z);
+}
+
+/* Illinois regula falsi on the true field inside [a, b] where ga and gb differ in sign.
+ * Keeps the bracket, so it never leaves the interval that the bisection established. */
+inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, float ga, float gb,
+                         int iters, int *cost)
+{
+    int side = 0;
+    for (int k = 0; k < iters; ++k) {
+        float denom = gb - ga;
+        float c = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);
+        if (!(c > a && c < b)) c = 0.5f * (a + b); /* guards NaN and a degenerate secant */
+        float gc = im_g(fld, r, c);
+        ++*cost;
+        if ((gc > 0.0f) == (gb > 0.0f)) {
+            b = c; gb = gc;
+            if (side == -1) ga *= 0.5f;
+            side = -1;
+        } else {
+            a = c; ga = gc;
+            if (side == 1) gb *= 0.5f;
+            side = 1;
+        }
+        if (b - a <= 1e-7f * fmax(fabs(a), fabs(b))) break;
+    }
+    float denom = gb - ga;
+    float c = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);
+    return (c >= a && c <= b) ? c : 0.5f * (a + b);
+}
+
+/* Bisection on the true field in [a, b], ga the value at a. Returns the bracket's midpoint. */
+inline float im_bisect_field(const im_field_t *fld, im_ray_t r, float a, float b, float ga,
+                             int iters, int *cost)
+{
+    int ina = ga > 0.0f;
+    for (int k = 0; k < iters; ++k) {
+        float m = 0.5f * (a + b);
+        float gm = im_g(fld, r, m);
+        ++*cost;
+        if ((gm > 0.0f) == ina) a = m; else b = m;
+    }
+    return 0.5f * (a + b);
+}
+
+/* The default look: a grey albedo lit by one key light from the camera's upper left, plus a
+ * dim ambient term; two-sided, so a camera inside the surface sees its inside lit too. */
+inline float4 im_shade(float3 n, float3 d, float3 light)
+{
+    float3 ns = dot(n, d) > 0.0f ? -n : n;
+    float diffuse = fmax(dot(ns, light), 0.0f);
+    float facing = fmax(-dot(ns, d), 0.0f);
+    float lum = 0.08f + 0.72f * diffuse + 0.12f * facing;
+    return (float4)(0.80f * lum, 0.78f * lum, 0.74f * lum, 1.0f);
+}
+
+/* The outward unit normal at p: -grad F / |grad F| (inside is F > T). Where the gradient
+ * vanishes or overflows (a singular centre, a flat spot) it falls back to facing the ray. */
+inline float3 im_normal(const im_field_t *fld, float3 p, float3 d)
+{
+    float3 g;
+    im_field_grad(fld, p, &g);
+    float len = length(g);
+    if (!(len > 0.0f) || !isfinite(len)) {
+        /* rescale before giving up: |g| may overflow float while its direction is fine */
+        float m = fmax(fabs(g.x), fmax(fabs(g.y), fabs(g.z)));
+        if (!(m > 0.0f) || !isfinite(m)) return -d;
+        g /= m;
+        len = length(g);
+    }
+    return -g / len;
+}

@@ -1,0 +1,30 @@
+/* Structs shared by the kernel files. None crosses the host boundary: kernels take plain
+ * arguments and pack them into these private structs, so no host/device layout must agree. */
+#ifndef IM_TYPES_H
+#define IM_TYPES_H
+
+/* The binned base mesh: bins tile the grid box; bin b lists, contiguously, a copy of every
+ * vertex whose (tail-cut) support overlaps it. */
+typedef struct {
+    __global const int *bin_start;    /* nbins + 1 offsets into vtx / vsq */
+    __global const float4 *vtx;       /* xyz: position in the local frame, w: 1 / R^2 */
+    __global const float2 *vsq;       /* x: strength s, y: q beyond which the term is 0 */
+    float inv_bin;                    /* 1 / bin edge length */
+    int4 bin_dims;                    /* bins along x, y, z */
+    float threshold;                  /* T */
+    float sharpness;                  /* Blinn's b */
+#if IM_NOISE
+    __global const float4 *noise_off; /* per octave: (f l^o origin + offset) mod 256, scale in w */
+    float noise_amp;                  /* a */
+    float noise_gain;                 /* g */
+    int noise_octaves;                /* O */
+#endif
+} im_field_t;
+
+/* One ray in the local frame. */
+typedef struct {
+    float3 o;
+    float3 d;   /* unit length */
+} im_ray_t;
+
+#endif

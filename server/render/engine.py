@@ -1,0 +1,499 @@
+"""The renderer: scene in, frame out, on one OpenCL device.
+
+Stages (each timed in :attr:`Frame.stats`):
+
+1. *field*: the local frame, the bound on where the surface can be, the vertex bins (prep.py);
+   for the infinite-support falloffs the bound is then tightened on a coarse lattice with the
+   same conservative brick test the front uses.
+2. *front* (grid method): bricks of IM_BRICK^3 cells are visited breadth-first from the bricks
+   that hold vertices; a brick whose conservative bound on F reaches T opens its 26 neighbours,
+   and one that the surface may cross is kept. Empty space is never evaluated.
+3. *corners*: F - T at the (IM_BRICK+1)^3 corners of each kept brick; bricks whose corners all
+   share a sign are dropped from the brick table (they hold no alive cell).
+4. *render*: one work-item per pixel, in bands of rows so a render can be cancelled between
+   launches: a brick DDA, a cell DDA in occupied bricks, substeps over the trilinear
+   interpolant in alive cells, bisection, then regula falsi on the true F.
+
+The plain marching baseline (method "march") shares stage 1 and the field code, and marches F
+with a fixed step through the same bins.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import pyopencl as cl
+import pyopencl.cltypes as clt
+
+from . import prep as P
+from .program import BRICK, BuiltProgram, KernelSpec, ProgramCache
+from .scene import Camera, Channel, Falloff, Scene
+
+FLT_MAX = float(np.finfo(np.float32).max)
+#: cells along the longest axis of the coarse lattice that tightens infinite-support bounds
+TIGHTEN_RESOLUTION = 48
+#: pixels per render launch; the cancel hook is polled between launches
+BAND_PIXELS = 1 << 16
+
+
+class RenderCancelled(Exception):
+    """Raised when the cancel hook of :meth:`Renderer.render` returned True."""
+
+
+@dataclass
+class Frame:
+    """One rendered frame: (H, W) float32 channels by EXR name, and what it cost."""
+
+    camera: Camera
+    channels: dict[str, np.ndarray]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    def to_exr(self, compression: str = "zip") -> bytes:
+        """The frame as an OpenEXR file in memory (see exr.encode_exr)."""
+        from .exr import encode_exr
+
+        header = {
+            f"isomarch/{k}": v
+            for k, v in self.stats.items()
+            if isinstance(v, (int, float, str)) and not isinstance(v, bool)
+        }
+        return encode_exr(self.channels, self.camera, compression=compression, extra_header=header)
+
+
+@dataclass
+class GridState:
+    """The prepared grid of one frame (kept for tests and benchmarks)."""
+
+    lattice: P.Lattice
+    bins: P.Bins
+    table: np.ndarray  # (nbz, nby, nbx) int32 slot or -1
+    kept: np.ndarray  # (K,3) bricks whose corners were evaluated
+    alive: np.ndarray  # (K,) bool
+    visited: int  # bricks classified by the front
+    waves: int
+    corners_dev: cl.Buffer | None
+
+
+def list_devices() -> list[dict[str, str | bool]]:
+    """Every OpenCL device of every platform, with the one :class:`Renderer` picks by default."""
+    out: list[dict[str, str | bool]] = []
+    default = _choose_device(None)
+    for plat in cl.get_platforms():
+        for dev in plat.get_devices():
+            out.append(
+                {
+                    "platform": plat.name,
+                    "device": dev.name.strip(),
+                    "type": cl.device_type.to_string(dev.type),
+                    "version": dev.version,
+                    "compute_units": str(dev.max_compute_units),
+                    "global_mem_bytes": str(dev.global_mem_size),
+                    "selected": dev.int_ptr == default.int_ptr,
+                }
+            )
+    return out
+
+
+def _choose_device(device: str | None) -> cl.Device:
+    """PoCL's CPU device by default; else the first device whose platform or name contains
+    ``device`` (case-insensitive), e.g. "nvidia", "pocl", "cuda", "gpu"."""
+    plats = cl.get_platforms()
+    if not plats:
+        raise RuntimeError("no OpenCL platform found (is pocl-binary-distribution installed?)")
+    want = (device or "pocl").lower()
+    for plat in plats:
+        for dev in plat.get_devices():
+            names = f"{plat.name} {dev.name} {cl.device_type.to_string(dev.type)}".lower()
+            if want in names or (want == "pocl" and "portable computing language" in names):
+                return dev
+    if device is None:
+        return plats[0].get_devices()[0]
+    raise ValueError(f"no OpenCL device matches {device!r}")
+
+
+def _f4(v: np.ndarray | tuple[float, ...], w: float = 0.0) -> np.ndarray:
+    return clt.make_float4(float(v[0]), float(v[1]), float(v[2]), float(w))
+
+
+def _i4(v: tuple[int, ...] | np.ndarray) -> np.ndarray:
+    return clt.make_int4(int(v[0]), int(v[1]), int(v[2]), 0)
+
+
+class Renderer:
+    """Renders scenes on one OpenCL device. Create once; programs are built once per KernelSpec
+    and kept. One render at a time per Renderer (a lock serializes callers)."""
+
+    def __init__(self, device: str | None = None, cache_dir: str | None = None) -> None:
+        self.device = _choose_device(device)
+        self.ctx = cl.Context([self.device])
+        self.queue = cl.CommandQueue(self.ctx)
+        self.programs = ProgramCache(self.ctx, cache_dir)
+        self._lock = threading.Lock()
+        self.device_name = f"{self.device.platform.name}: {self.device.name.strip()}"
+
+    # ---------------------------------------------------------------- buffers and arguments
+    def _buf(self, arr: np.ndarray) -> cl.Buffer:
+        arr = np.ascontiguousarray(arr)
+        if arr.nbytes == 0:
+            arr = np.zeros(1, dtype=arr.dtype)
+        return cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=arr)
+
+    def _out(self, nbytes: int) -> cl.Buffer:
+        return cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+
+    def _field_args(self, scene: Scene, spec: KernelSpec, prep: P.FieldPrep, bins: P.Bins) -> list:
+        args: list = [
+            self._buf(bins.start),
+            self._buf(bins.vtx),
+            self._buf(bins.vsq),
+            np.float32(1.0 / bins.bin_size),
+            _i4(bins.dims),
+            np.float32(scene.field.threshold),
+            np.float32(scene.field.sharpness),
+        ]
+        if spec.noise:
+            nz = scene.field.noise
+            assert nz is not None
+            offs = np.zeros((nz.octaves, 4), dtype=np.float32)
+            for o in range(nz.octaves):
+                scale = nz.frequency * nz.lacunarity**o
+                # lattice coordinates of the local origin, reduced by perlin's period in float64
+                offs[o, :3] = np.mod(scale * prep.origin + np.asarray(nz.offset), 256.0)
+                offs[o, 3] = scale
+            args += [
+                self._buf(offs),
+                np.float32(nz.amplitude),
+                np.float32(nz.gain),
+                np.int32(nz.octaves),
+            ]
+        return args
+
+    # ---------------------------------------------------------------- stage 1: field bounds
+    def _classify(
+        self, built: BuiltProgram, fargs: list, bricks: np.ndarray, brick_size: float,
+        bin_bricks: int, noise_range: tuple[float, float],
+    ) -> np.ndarray:
+        n = bricks.shape[0]
+        b4 = np.zeros((n, 4), dtype=np.int32)
+        b4[:, :3] = bricks
+        out = np.empty(n, dtype=np.uint8)
+        out_dev = self._out(n)
+        built.kernels["im_classify_bricks"](
+            self.queue, (n,), None, *fargs, self._buf(b4), np.int32(n), np.float32(brick_size),
+            np.int32(bin_bricks), np.float32(noise_range[0]), np.float32(noise_range[1]), out_dev,
+        )
+        cl.enqueue_copy(self.queue, out, out_dev)
+        return out
+
+    def _tighten(self, scene: Scene, spec: KernelSpec, built: BuiltProgram,
+                 prep: P.FieldPrep) -> P.FieldPrep:
+        """Shrinks the analytic bound of an infinite-support field to the coarse boxes whose
+        conservative bound on F reaches T."""
+        lat = P.make_lattice(prep.box_hi, TIGHTEN_RESOLUTION, 1)
+        bins = P.build_bins(prep, lat)
+        fargs = self._field_args(scene, spec, prep, bins)
+        nb = lat.bricks
+        zz, yy, xx = np.meshgrid(*(np.arange(n) for n in nb[::-1]), indexing="ij")
+        boxes = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
+        cls = self._classify(built, fargs, boxes, lat.brick_size, bins.bin_bricks,
+                             prep.noise_range)
+        hot = boxes[cls >= 1]
+        if hot.shape[0] == 0:
+            return replace(prep, empty=True)
+        lo = hot.min(axis=0) * lat.brick_size
+        hi = np.minimum((hot.max(axis=0) + 1) * lat.brick_size, prep.box_hi)
+        return replace(
+            prep,
+            origin=prep.origin + lo,
+            pos=prep.pos - lo,
+            seeds=prep.seeds - lo,
+            box_hi=hi - lo,
+        )
+
+    def field_prep(self, scene: Scene) -> tuple[P.FieldPrep, KernelSpec, BuiltProgram]:
+        spec = KernelSpec.for_scene(scene)
+        built = self.programs.get(spec)
+        prep = P.prepare_field(scene)
+        if not prep.empty and not scene.field.falloff.compact:
+            prep = self._tighten(scene, spec, built, prep)
+        return prep, spec, built
+
+    # ---------------------------------------------------------------- stages 2-3: the grid
+    def _front(self, built: BuiltProgram, fargs: list, prep: P.FieldPrep, lat: P.Lattice,
+               bins: P.Bins, cancel: Callable[[], bool] | None) -> GridState:
+        nb = np.asarray(lat.bricks, dtype=np.int64)
+        visited = np.zeros(int(np.prod(nb)), dtype=bool)
+
+        def lin(b: np.ndarray) -> np.ndarray:
+            return (b[:, 2] * nb[1] + b[:, 1]) * nb[0] + b[:, 0]
+
+        frontier = P.seed_bricks(prep, lat)
+        kept: list[np.ndarray] = []
+        waves = 0
+        n_visited = 0
+        while frontier.shape[0]:
+            if cancel is not None and cancel():
+                raise RenderCancelled("cancelled during grid preparation")
+            visited[lin(frontier)] = True
+            n_visited += frontier.shape[0]
+            waves += 1
+            cls = self._classify(built, fargs, frontier, lat.brick_size, bins.bin_bricks,
+                                 prep.noise_range)
+            kept.append(frontier[cls == 2])
+            opened = frontier[cls >= 1]
+            nxt = (opened[:, None, :] + P.NEIGHBOURS[None, :, :]).reshape(-1, 3)
+            nxt = nxt[np.all((nxt >= 0) & (nxt < nb), axis=1)]
+            ids = np.unique(lin(nxt))
+            ids = ids[~visited[ids]]
+            frontier = np.stack(
+                [ids % nb[0], (ids // nb[0]) % nb[1], ids // (nb[0] * nb[1])], axis=1
+            )
+        kept_arr = np.concatenate(kept) if kept else np.zeros((0, 3), dtype=np.int64)
+        return self._corners(built, fargs, lat, bins, kept_arr, n_visited, waves)
+
+    def _corners(self, built: BuiltProgram, fargs: list, lat: P.Lattice, bins: P.Bins,
+                 kept: np.ndarray, n_visited: int, waves: int) -> GridState:
+        nb = lat.bricks
+        table = np.full(nb[2] * nb[1] * nb[0], -1, dtype=np.int32)
+        k = kept.shape[0]
+        corners_dev = None
+        alive = np.zeros(k, dtype=bool)
+        if k:
+            ncorn = (BRICK + 1) ** 3
+            b4 = np.zeros((k, 4), dtype=np.int32)
+            b4[:, :3] = kept
+            corners_dev = self._out(4 * k * ncorn)
+            built.kernels["im_eval_corners"](
+                self.queue, (k * ncorn,), None, *fargs, self._buf(b4), np.int32(k),
+                np.float32(lat.cell), corners_dev,
+            )
+            alive_dev = self._out(k)
+            built.kernels["im_alive_bricks"](self.queue, (k,), None, corners_dev, np.int32(k),
+                                             alive_dev)
+            alive8 = np.empty(k, dtype=np.uint8)
+            cl.enqueue_copy(self.queue, alive8, alive_dev)
+            alive = alive8.astype(bool)
+            ids = (kept[:, 2] * nb[1] + kept[:, 1]) * nb[0] + kept[:, 0]
+            table[ids[alive]] = np.nonzero(alive)[0].astype(np.int32)
+        return GridState(
+            lattice=lat, bins=bins, table=table.reshape(nb[2], nb[1], nb[0]), kept=kept,
+            alive=alive, visited=n_visited, waves=waves, corners_dev=corners_dev,
+        )
+
+    # ---------------------------------------------------------------- public API
+    def prepare_grid(self, scene: Scene, cancel: Callable[[], bool] | None = None
+                     ) -> tuple[P.FieldPrep, GridState | None]:
+        """Stages 1-3 only (tests and benchmarks inspect the front with it)."""
+        with self._lock:
+            scene = scene.model_copy(update={"render": scene.render.model_copy(
+                update={"method": "grid"})})
+            prep, spec, built = self.field_prep(scene)
+            if prep.empty:
+                return prep, None
+            lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
+            bins = P.build_bins(prep, lat)
+            fargs = self._field_args(scene, spec, prep, bins)
+            grid = self._front(built, fargs, prep, lat, bins, cancel)
+            self.queue.finish()
+            return prep, grid
+
+    def estimate(self, scene: Scene) -> dict[str, Any]:
+        """What rendering would cost, without running a kernel: kernel spec, grid shape, dense
+        cell count and an upper bound on device memory."""
+        spec = KernelSpec.for_scene(scene)
+        prep = P.prepare_field(scene)
+        out: dict[str, Any] = {"kernel_spec": spec.as_dict(), "empty": prep.empty,
+                               "vertices": int(prep.pos.shape[0])}
+        if prep.empty:
+            out.update(grid_shape=[0, 0, 0], cells_dense=0, corners_dense=0,
+                       memory_bytes_estimate=0)
+            return out
+        lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
+        cells = lat.cells
+        nbricks = int(np.prod(lat.bricks))
+        entries_guess = int(prep.pos.shape[0]) * 27
+        mem = nbricks * 4 + min(entries_guess, P.MAX_BIN_ENTRIES) * 24
+        if scene.render.method == "grid":
+            mem += nbricks * (BRICK + 1) ** 3 * 4  # worst case: every brick kept
+        w, h = scene.camera.width, scene.camera.height
+        mem += w * h * 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance
+                            + spec.cost)
+        out.update(
+            grid_shape=list(cells),
+            cells_dense=int(np.prod(cells)),
+            corners_dense=lat.dense_corners(),
+            cell_size=lat.cell,
+            bricks_dense=nbricks,
+            memory_bytes_estimate=int(mem),
+        )
+        return out
+
+    def render(self, scene: Scene, cancel: Callable[[], bool] | None = None) -> Frame:
+        """Renders scene. ``cancel`` is polled between kernel launches; when it returns True
+        the render stops with :class:`RenderCancelled`."""
+        with self._lock:
+            return self._render(scene, cancel)
+
+    def _render(self, scene: Scene, cancel: Callable[[], bool] | None) -> Frame:
+        t_start = time.perf_counter()
+        stats: dict[str, Any] = {"device": self.device_name, "method": scene.render.method}
+        spec = KernelSpec.for_scene(scene)
+        n_before = len(self.programs)
+        built = self.programs.get(spec)
+        stats["program_cached"] = len(self.programs) == n_before
+        stats["kernel_spec"] = ",".join(spec.defines())
+        t = time.perf_counter()
+        stats["build_s"] = t - t_start
+        prep, _, _ = self.field_prep(scene)
+        cam = scene.camera
+        w, h = cam.width, cam.height
+        if prep.empty:
+            stats.update(field_s=time.perf_counter() - t, prep_s=0.0, render_s=0.0,
+                         corners_evaluated=0, corners_dense=0)
+            stats["total_s"] = time.perf_counter() - t_start
+            return Frame(cam, _blank_channels(scene), stats)
+
+        lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
+        bins = P.build_bins(prep, lat)
+        fargs = self._field_args(scene, spec, prep, bins)
+        self.queue.finish()
+        stats["field_s"] = time.perf_counter() - t
+        stats["bin_entries"] = bins.entries
+        stats["bin_bricks"] = bins.bin_bricks
+        stats["vertices"] = int(prep.pos.shape[0])
+
+        t = time.perf_counter()
+        grid = None
+        if spec.method == "grid":
+            grid = self._front(built, fargs, prep, lat, bins, cancel)
+            self.queue.finish()
+            n_alive = int(grid.alive.sum())
+            stats.update(
+                grid_shape="x".join(str(c) for c in lat.cells),
+                cell_size=lat.cell,
+                bricks_dense=int(np.prod(lat.bricks)),
+                bricks_visited=grid.visited,
+                bricks_kept=int(grid.kept.shape[0]),
+                bricks_alive=n_alive,
+                front_waves=grid.waves,
+                corners_evaluated=int(grid.kept.shape[0]) * (BRICK + 1) ** 3,
+                corners_dense=lat.dense_corners(),
+                grid_bytes=int(grid.kept.shape[0]) * (BRICK + 1) ** 3 * 4 + grid.table.nbytes,
+            )
+        else:
+            stats.update(corners_evaluated=0, corners_dense=0)
+        stats["prep_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        channels = self._trace(scene, spec, built, fargs, prep, lat, grid, cancel)
+        stats["render_s"] = time.perf_counter() - t
+        stats["total_s"] = time.perf_counter() - t_start
+        stats["width"], stats["height"] = w, h
+        return Frame(cam, channels, stats)
+
+    # ---------------------------------------------------------------- stage 4: per pixel
+    def _trace(self, scene: Scene, spec: KernelSpec, built: BuiltProgram, fargs: list,
+               prep: P.FieldPrep, lat: P.Lattice, grid: GridState | None,
+               cancel: Callable[[], bool] | None) -> dict[str, np.ndarray]:
+        cam = scene.camera
+        w, h = cam.width, cam.height
+        npix = w * h
+        f, r, u = cam.basis()
+        tan_half = math.tan(math.radians(cam.fov_y_deg) / 2.0)
+        light = -0.6 * f + 0.6 * u - 0.45 * r
+        light /= np.linalg.norm(light)
+        cam_args = [
+            np.int32(w), np.int32(h), None,  # row0 per band
+            _f4(np.asarray(cam.position, dtype=np.float64) - prep.origin),
+            _f4(f), _f4(r), _f4(u),
+            clt.make_float2(tan_half * w / h, tan_half),
+            np.float32(cam.near),
+            np.float32(cam.far if cam.far is not None else FLT_MAX),
+            _f4(light),
+        ]
+        rs = scene.render
+        outs = {"rgba": self._out(16 * npix), "z": self._out(4 * npix)}
+        if spec.normals:
+            outs["n"] = self._out(16 * npix)
+        if spec.positions:
+            outs["p"] = self._out(16 * npix)
+        if spec.distance:
+            outs["t"] = self._out(4 * npix)
+        if spec.cost:
+            outs["cost"] = self._out(4 * npix)
+        if spec.method == "grid":
+            assert grid is not None
+            kern = built.kernels["im_render_grid"]
+            corners = grid.corners_dev if grid.corners_dev is not None else self._out(4)
+            method_args = [
+                np.float32(lat.cell), _i4(lat.bricks), self._buf(grid.table.ravel()), corners,
+                np.int32(rs.grid.substeps), np.int32(rs.bisect_iters), np.int32(rs.refine_iters),
+                np.float32(rs.z_background),
+            ]
+        else:
+            kern = built.kernels["im_render_march"]
+            step = float(np.max(prep.box_hi)) / rs.march.steps
+            method_args = [
+                _f4(lat.extent), np.float32(step), np.int32(rs.bisect_iters),
+                np.float32(rs.z_background),
+            ]
+        rows = max(1, BAND_PIXELS // w)
+        for row0 in range(0, h, rows):
+            if cancel is not None and cancel():
+                raise RenderCancelled("cancelled during rendering")
+            nrows = min(rows, h - row0)
+            cam_args[2] = np.int32(row0)
+            kern(self.queue, (w, nrows), None, *fargs, *cam_args, *method_args,
+                 *outs.values())
+        host = {}
+        for name, buf in outs.items():
+            comps = 4 if name in ("rgba", "n", "p") else 1
+            arr = np.empty((h, w, comps) if comps > 1 else (h, w), dtype=np.float32)
+            cl.enqueue_copy(self.queue, arr, buf)
+            host[name] = arr
+        self.queue.finish()
+        rgba = host["rgba"]
+        ch: dict[str, np.ndarray] = {
+            "R": rgba[..., 0].copy(), "G": rgba[..., 1].copy(), "B": rgba[..., 2].copy(),
+            "A": rgba[..., 3].copy(), "Z": host["z"],
+        }
+        if "n" in host:
+            for k, axis in enumerate("XYZ"):
+                ch[f"N.{axis}"] = host["n"][..., k].copy()
+        if "p" in host:
+            hitmask = host["p"][..., 3] > 0
+            for k, axis in enumerate("XYZ"):
+                world = host["p"][..., k].astype(np.float64) + prep.origin[k]
+                ch[f"P.{axis}"] = np.where(hitmask, world, 0.0).astype(np.float32)
+        if "t" in host:
+            ch["T"] = host["t"]
+        if "cost" in host:
+            ch["cost"] = host["cost"]
+        return ch
+
+
+def _blank_channels(scene: Scene) -> dict[str, np.ndarray]:
+    """The frame of a scene whose field never reaches T: every pixel a miss."""
+    h, w = scene.camera.height, scene.camera.width
+    z = np.zeros((h, w), dtype=np.float32)
+    ch = {"R": z, "G": z.copy(), "B": z.copy(), "A": z.copy(),
+          "Z": np.full((h, w), scene.render.z_background, dtype=np.float32)}
+    chans = set(scene.render.channels)
+    for group in (Channel.N, Channel.P):
+        if group in chans:
+            for axis in "XYZ":
+                ch[f"{group.value}.{axis}"] = z.copy()
+    if Channel.T in chans:
+        ch["T"] = np.full((h, w), scene.render.z_background, dtype=np.float32)
+    if Channel.cost in chans:
+        ch["cost"] = z.copy()
+    return ch
+
+
+__all__ = ["Frame", "Renderer", "RenderCancelled", "list_devices", "Falloff"]

@@ -1,0 +1,253 @@
+"""Host-side preparation, in float64: the local frame, the surface's bounding box, the grid
+lattice, and the vertex bins that every kernel evaluates the field through.
+
+Nothing here touches OpenCL; the engine uploads what these functions return.
+
+Error of the tail cut (infinite-support falloffs). A vertex's term is dropped where
+``|s_i| k(q) < tail_cutoff * T``, so at any point the cut changes D by at most
+``n_cut * tail_cutoff * T`` (n_cut: the vertices cut there, at most N) and F by at most that
+times ``max|1 + a fbm|``. With the default 1e-9 and a million vertices that is 1e-3 T.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .scene import Falloff, Scene
+
+#: Vertex-bin entries allowed before bins are made coarser (24 bytes each on the device).
+MAX_BIN_ENTRIES = 24_000_000
+#: Bins allowed (4 bytes each for the offsets).
+MAX_BINS = 4_000_000
+
+
+@dataclass
+class FieldPrep:
+    """The scene's field in its local frame: what the kernels need, before binning."""
+
+    origin: np.ndarray  # (3,) float64: world position of the local frame's origin
+    pos: np.ndarray  # (N,3) float64 local positions (vertices with s = 0 dropped)
+    inv_r2: np.ndarray  # (N,) 1 / R^2
+    strength: np.ndarray  # (N,)
+    q_cut: np.ndarray  # (N,) the term is 0 for q >= q_cut
+    support: np.ndarray  # (N,) world radius of the (cut) support: R sqrt(q_cut)
+    box_lo: np.ndarray  # (3,) local: the box that holds every point where F >= T
+    box_hi: np.ndarray  # (3,)
+    noise_range: tuple[float, float]  # bounds of the noise factor 1 + a fbm
+    empty: bool  # True when F < T everywhere: nothing to render
+    seeds: np.ndarray  # (M,3) local positions of the vertices that can hold inside (front seeds)
+
+
+def k_of_q(falloff: Falloff, q: np.ndarray, sharpness: float) -> np.ndarray:
+    """k(q) of FIELD.md in float64, 0 outside the support."""
+    q = np.asarray(q, dtype=np.float64)
+    if falloff is Falloff.linear:
+        return np.where(q < 1, 1 - np.sqrt(np.minimum(q, 1)), 0.0)
+    if falloff is Falloff.soft:
+        return np.where(q < 1, (1 - np.minimum(q, 1)) ** 3, 0.0)
+    if falloff is Falloff.wyvill:
+        w = 1 - (4 / 9) * q**3 + (17 / 9) * q**2 - (22 / 9) * q
+        return np.where(q < 1, w, 0.0)
+    if falloff is Falloff.blinn:
+        return np.exp(-sharpness * q)
+    return 1.0 / np.maximum(q, 1e-12)
+
+
+def prepare_field(scene: Scene) -> FieldPrep:
+    """Everything about the field that does not depend on the grid resolution."""
+    fld = scene.field
+    T = fld.threshold
+    pos, rad, st = scene.mesh.arrays()
+    keep = st != 0.0
+    pos, rad, st = pos[keep], rad[keep], st[keep]
+    nlo, nhi = fld.noise.factor_range() if fld.noise is not None else (1.0, 1.0)
+    eps = scene.render.tail_cutoff
+    fall = fld.falloff
+
+    if fall.compact:
+        q_cut = np.ones_like(st)
+    elif fall is Falloff.blinn:
+        q_cut = np.log(np.maximum(np.abs(st) / (eps * T), 1.0)) / fld.sharpness
+    else:
+        q_cut = np.abs(st) / (eps * T)
+    alive = q_cut > 0
+    pos, rad, st, q_cut = pos[alive], rad[alive], st[alive], q_cut[alive]
+
+    # Vertices that can make F exceed T: positive ones, or all of them where the noise factor
+    # can turn negative (then a negative density times a negative factor is positive).
+    can_inside = st > 0 if nlo >= 0 else np.ones_like(st, dtype=bool)
+    amax = max(abs(nlo), abs(nhi))
+    s_sum = float(np.abs(st[can_inside]).sum())
+    ratio = s_sum * amax / T
+    # Beyond r_i of every such vertex, each term is at most |s_i| T / (s_sum amax), so F < T.
+    if fall.compact:
+        reach = rad.copy()
+    elif fall is Falloff.blinn:
+        reach = rad * math.sqrt(max(math.log(ratio), 0.0) / fld.sharpness) if ratio > 1 else 0 * rad
+    else:
+        reach = rad * math.sqrt(ratio)
+    reach = np.minimum(reach, rad * np.sqrt(q_cut))
+    in_box = can_inside & (reach > 0)
+    # k <= 1 everywhere except for inverse_square, whose centres are singular
+    empty = (ratio <= 1.0 and fall is not Falloff.inverse_square) or not bool(in_box.any())
+    if pos.shape[0] == 0:
+        empty = True
+
+    if empty:
+        origin = pos.mean(axis=0) if pos.shape[0] else np.zeros(3)
+        lo = hi = np.zeros(3)
+    else:
+        wlo = (pos[in_box] - reach[in_box, None]).min(axis=0)
+        whi = (pos[in_box] + reach[in_box, None]).max(axis=0)
+        origin = wlo
+        lo, hi = np.zeros(3), whi - wlo
+    return FieldPrep(
+        origin=origin,
+        pos=pos - origin,
+        inv_r2=1.0 / rad**2,
+        strength=st,
+        q_cut=q_cut,
+        support=rad * np.sqrt(q_cut),
+        box_lo=lo,
+        box_hi=hi,
+        noise_range=(nlo, nhi),
+        empty=empty,
+        seeds=pos[can_inside] - origin,
+    )
+
+
+@dataclass
+class Lattice:
+    """A grid of cubic cells of edge ``cell`` from the local origin, padded to whole bricks."""
+
+    cell: float
+    bricks: tuple[int, int, int]  # bricks along x, y, z
+    brick: int  # cells per brick edge
+
+    @property
+    def cells(self) -> tuple[int, int, int]:
+        b = self.brick
+        return (self.bricks[0] * b, self.bricks[1] * b, self.bricks[2] * b)
+
+    @property
+    def brick_size(self) -> float:
+        return self.cell * self.brick
+
+    @property
+    def extent(self) -> np.ndarray:
+        return np.asarray(self.bricks, dtype=np.float64) * self.brick_size
+
+    def dense_corners(self) -> int:
+        c = self.cells
+        return (c[0] + 1) * (c[1] + 1) * (c[2] + 1)
+
+
+def make_lattice(box_hi: np.ndarray, resolution: int, brick: int) -> Lattice:
+    """resolution cells along the longest axis of [0, box_hi]."""
+    longest = float(np.max(box_hi))
+    cell = longest / resolution if longest > 0 else 1.0
+    cells = np.maximum(np.ceil(box_hi / cell - 1e-9), 1).astype(np.int64)
+    bricks = tuple(int(x) for x in np.ceil(cells / brick).astype(np.int64))
+    return Lattice(cell=cell, bricks=bricks, brick=brick)  # type: ignore[arg-type]
+
+
+@dataclass
+class Bins:
+    """Per bin, a contiguous copy of every vertex whose support overlaps the bin."""
+
+    start: np.ndarray  # (nbins+1,) int32
+    vtx: np.ndarray  # (entries, 4) float32: local xyz, 1/R^2
+    vsq: np.ndarray  # (entries, 2) float32: s, q_cut
+    bin_bricks: int  # bin edge in bricks
+    dims: tuple[int, int, int]
+    bin_size: float  # world units
+
+    @property
+    def entries(self) -> int:
+        return int(self.vtx.shape[0])
+
+    def nbytes(self) -> int:
+        return self.start.nbytes + self.vtx.nbytes + self.vsq.nbytes
+
+
+def _bin_ranges(prep: FieldPrep, size: float, dims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # a small relative margin keeps float32 points on a bin face inside both bins' lists
+    margin = prep.support * 1e-5 + size * 1e-6
+    lo = np.floor((prep.pos - (prep.support + margin)[:, None]) / size).astype(np.int64)
+    hi = np.floor((prep.pos + (prep.support + margin)[:, None]) / size).astype(np.int64)
+    lo = np.clip(lo, 0, dims - 1)
+    hi = np.clip(hi, 0, dims - 1)
+    outside = np.any(
+        (prep.pos + prep.support[:, None] < 0) | (prep.pos - prep.support[:, None] > dims * size),
+        axis=1,
+    )
+    hi[outside] = lo[outside] - 1  # no bins at all
+    return lo, hi
+
+
+def build_bins(prep: FieldPrep, lat: Lattice) -> Bins:
+    """Bins aligned to whole bricks, as fine as the entry budget allows."""
+    n = prep.pos.shape[0]
+    nb = np.asarray(lat.bricks, dtype=np.int64)
+    k = 1
+    while True:
+        dims = -(-nb // k)
+        size = k * lat.brick_size
+        lo, hi = _bin_ranges(prep, size, dims)
+        counts = np.prod(np.maximum(hi - lo + 1, 0), axis=1)
+        entries = int(counts.sum())
+        if (entries <= MAX_BIN_ENTRIES and int(np.prod(dims)) <= MAX_BINS) or np.all(dims == 1):
+            break
+        k *= 2
+    nbins = int(np.prod(dims))
+    # Enumerate (bin, vertex) pairs: vertex i covers the box lo[i]..hi[i] of bins.
+    vid = np.repeat(np.arange(n), counts)
+    ext = np.maximum(hi - lo + 1, 0)[vid]
+    # position of each pair inside its vertex's box, unravelled x-fastest
+    first = np.repeat(np.cumsum(counts) - counts, counts)
+    local = np.arange(entries) - first
+    ox = local % ext[:, 0]
+    oy = (local // ext[:, 0]) % ext[:, 1]
+    oz = local // (ext[:, 0] * ext[:, 1])
+    bx, by, bz = lo[vid, 0] + ox, lo[vid, 1] + oy, lo[vid, 2] + oz
+    bin_id = (bz * dims[1] + by) * dims[0] + bx
+    order = np.lexsort((vid, bin_id))
+    bin_id, vid = bin_id[order], vid[order]
+    start = np.zeros(nbins + 1, dtype=np.int64)
+    np.add.at(start, bin_id + 1, 1)
+    start = np.cumsum(start).astype(np.int32)
+    vtx = np.empty((entries, 4), dtype=np.float32)
+    vtx[:, :3] = prep.pos[vid]
+    vtx[:, 3] = prep.inv_r2[vid]
+    vsq = np.empty((entries, 2), dtype=np.float32)
+    vsq[:, 0] = prep.strength[vid]
+    # float32 of a huge q_cut would overflow to inf: fine, it only means "no cut".
+    vsq[:, 1] = np.minimum(prep.q_cut[vid], 3.0e38)
+    return Bins(
+        start=start,
+        vtx=vtx,
+        vsq=vsq,
+        bin_bricks=k,
+        dims=(int(dims[0]), int(dims[1]), int(dims[2])),
+        bin_size=size,
+    )
+
+
+def seed_bricks(prep: FieldPrep, lat: Lattice) -> np.ndarray:
+    """Unique (M,3) int brick coordinates holding a vertex that can hold inside."""
+    if prep.seeds.shape[0] == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    b = np.floor(prep.seeds / lat.brick_size).astype(np.int64)
+    nb = np.asarray(lat.bricks)
+    ok = np.all((b >= 0) & (b < nb), axis=1)
+    return np.unique(b[ok], axis=0)
+
+
+#: the 26 neighbours of a brick
+NEIGHBOURS = np.array(
+    [(x, y, z) for z in (-1, 0, 1) for y in (-1, 0, 1) for x in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
+    dtype=np.int64,
+)
