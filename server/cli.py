@@ -1,2 +1,95 @@
+"""``isomarch-server``: the service's command line (a typer app; one subcommand per verb).
+
+``isomarch-server serve`` validates the settings and builds the renderers before it listens, so
+a bad setting or a missing device ends it at once with a message that names the culprit.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from pydantic import ValidationError
+
+app = typer.Typer(
+    help="isomarch render service: ray-traces implicit surfaces with OpenCL.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+
+@app.callback()
+def _root() -> None:
+    """isomarch render service."""  # a callback keeps subcommands named even while only one
+
+
+def _fail(message: str, code: int = 2) -> typer.Exit:
+    typer.echo(f"isomarch-server: {message}", err=True)
+    return typer.Exit(code)
+
+
+def _settings_error(exc: ValidationError) -> str:
+    lines = ["invalid settings:"]
+    for e in exc.errors(include_url=False, include_input=False):
+        name = ".".join(str(p) for p in e["loc"]) or "(settings)"
+        env = f" (ISOMARCH_{name.upper()})" if e["loc"] else ""
+        lines.append(f"  {name}{env}: {e['msg']}")
+    return "\n".join(lines)
+
+
+@app.command()
+def serve(
+    host: Annotated[str | None, typer.Option(help="address to listen on [settings: host]")] = None,
+    port: Annotated[int | None, typer.Option(help="port to listen on [settings: port]")] = None,
+    settings_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--settings",
+            help="TOML, JSON or YAML settings file (ISOMARCH_* variables override it)",
+        ),
+    ] = None,
+    log_level: Annotated[str | None, typer.Option(help="uvicorn log level")] = None,
+) -> None:
+    """Serve the HTTP API (uvicorn) with settings from ISOMARCH_* variables and a file."""
+    import uvicorn
+
+    from .app import create_app
+    from .settings import Settings, SettingsFileError
+
+    overrides = {
+        k: v
+        for k, v in {
+            "host": host, "port": port, "settings_file": settings_file, "log_level": log_level,
+        }.items()
+        if v is not None
+    }
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        raise _fail(_settings_error(exc)) from None
+    except SettingsFileError as exc:
+        raise _fail(str(exc)) from None
+
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        api = create_app(settings)
+    except Exception as exc:  # no device, no platform, a kernel that does not build
+        raise _fail(f"cannot start the renderers ({settings.devices}): {exc}", code=1) from None
+
+    uvicorn.run(
+        api,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        timeout_graceful_shutdown=5,
+    )
+    sys.exit(0)
+
+
 def main() -> None:
-    pass
+    app()

@@ -1,0 +1,33 @@
+"""What the routes share: the service object and its ``Annotated`` dependency."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from fastapi import Depends, Request
+
+from ..settings import Settings
+from .observe import Metrics
+from .pool import RenderPool
+
+
+@dataclass
+class Service:
+    """Everything create_app() wires together, built once per app."""
+
+    settings: Settings
+    pool: RenderPool
+    metrics: Metrics
+    list_devices: Callable[[], list[dict[str, Any]]]
+    #: names of the devices the renderers run on, to mark them in GET /v1/devices
+    selected_devices: list[str]
+    version: str
+
+
+def get_service(request: Request) -> Service:
+    return request.app.state.service
+
+
+ServiceDep = Annotated[Service, Depends(get_service)]

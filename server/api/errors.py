@@ -1,0 +1,207 @@
+"""One error type for the whole API and the handlers that turn everything into an Error body.
+
+Routes raise :class:`ApiError`; pydantic validation errors become 422 with the field named;
+Starlette's 404/405 and any unexpected exception become the same JSON shape. No body ever
+carries a traceback, a file path or an exception's repr: the unexpected case is logged with
+the request id and answered with that id only.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from .schemas import Error, ErrorCode, FieldError
+
+log = logging.getLogger("isomarch.server.api")
+
+#: pydantic ctx keys that hold the bound a value violated, in order of preference.
+_LIMIT_KEYS = ("le", "lt", "ge", "gt", "max_length", "min_length", "multiple_of", "expected")
+
+#: loc components pydantic adds for union members ("float", "list[constrained-float]"): they are
+#: not fields of the document and are dropped from the dotted name.
+_TYPE_TAGS = {"float", "int", "str", "bool", "list", "tuple", "dict", "none", "null"}
+
+
+class ApiError(Exception):
+    """An error answered with an :class:`Error` body."""
+
+    def __init__(
+        self,
+        status: int,
+        code: ErrorCode,
+        message: str,
+        *,
+        field: str | None = None,
+        limit: int | float | str | None = None,
+        setting: str | None = None,
+        errors: Sequence[FieldError] = (),
+        headers: Mapping[str, str] | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.status = status
+        self.body = Error(
+            code=code,
+            message=message,
+            field=field,
+            limit=limit,
+            setting=setting,
+            errors=list(errors),
+        )
+        self.headers = dict(headers or {})
+
+
+def field_name(loc: Iterable[int | str], prefix: str | None = None) -> str | None:
+    """pydantic's loc as a dotted name ('camera.width'), union member tags dropped."""
+    parts = [prefix] if prefix else []
+    for p in loc:
+        s = str(p)
+        if isinstance(p, str) and ("[" in s or "-" in s or s in _TYPE_TAGS):
+            continue
+        parts.append(s)
+    return ".".join(parts) or None
+
+
+def _json_safe_limit(v: Any) -> int | float | str | None:
+    if isinstance(v, bool) or v is None:
+        return None
+    if isinstance(v, int):
+        return v
+    if isinstance(v, float):
+        return v if math.isfinite(v) else str(v)
+    if isinstance(v, str):
+        return v[:200]
+    return None
+
+
+def validation_api_error(exc: ValidationError, prefix: str | None = None) -> ApiError:
+    """A 422 naming every offending field and its bound."""
+    errors: list[FieldError] = []
+    for e in exc.errors(include_url=False, include_input=False):
+        ctx = e.get("ctx") or {}
+        limit = next((ctx[k] for k in _LIMIT_KEYS if k in ctx), None)
+        msg = e["msg"]
+        if e["type"] == "json_invalid":
+            msg = "body is not valid JSON: " + str(ctx.get("error", ""))[:200]
+        errors.append(
+            FieldError(
+                field=field_name(e["loc"], prefix),
+                message=msg,
+                type=e["type"],
+                limit=_json_safe_limit(limit),
+            )
+        )
+    first = errors[0] if errors else FieldError(field=None, message="invalid", type="invalid")
+    where = f"{first.field}: " if first.field else ""
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return ApiError(
+        422,
+        "validation_error",
+        f"{where}{first.message}{more}",
+        field=first.field,
+        limit=first.limit,
+        errors=errors,
+    )
+
+
+def error_response(request: Request | None, err: ApiError) -> JSONResponse:
+    body = err.body
+    rid = getattr(request.state, "request_id", None) if request is not None else None
+    _count_error(request.app if request is not None else None, body.code)
+    if rid:
+        body = body.model_copy(update={"request_id": rid})
+    return JSONResponse(
+        body.model_dump(mode="json"), status_code=err.status, headers=err.headers
+    )
+
+
+def _count_error(app: Any, code: str) -> None:
+    metrics = getattr(getattr(app, "state", None), "metrics", None)
+    if metrics is not None:
+        metrics.errors.labels(code).inc()
+
+
+_STARLETTE_CODES: dict[int, ErrorCode] = {
+    400: "bad_request",
+    401: "unauthorized",
+    404: "not_found",
+    405: "method_not_allowed",
+    413: "payload_too_large",
+    415: "unsupported_media_type",
+}
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Route every error path of the app to an Error body."""
+
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+        return error_response(request, exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def _request_validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [
+            FieldError(
+                field=field_name(e.get("loc", ())),
+                message=str(e.get("msg", "invalid")),
+                type=str(e.get("type", "invalid")),
+            )
+            for e in exc.errors()
+        ]
+        first = errors[0] if errors else FieldError(field=None, message="invalid", type="x")
+        return error_response(
+            request,
+            ApiError(422, "validation_error", first.message, field=first.field, errors=errors),
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = _STARLETTE_CODES.get(exc.status_code, "bad_request")
+        message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
+        headers = dict(exc.headers or {})
+        return error_response(request, ApiError(exc.status_code, code, message, headers=headers))
+
+
+class CatchAllMiddleware:
+    """Answers any exception that escapes the app with a 500 Error body and no detail.
+
+    Starlette's own last-resort handler re-raises after answering (so servers log twice and test
+    clients raise); this one logs once, with the request id, and swallows.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def send_wrapper(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        except Exception:
+            rid = scope.get("state", {}).get("request_id")
+            log.exception("unhandled error in request %s %s (id %s)", scope.get("method"),
+                          scope.get("path"), rid)
+            if started:
+                return  # the client sees a truncated response; nothing else can be done
+            _count_error(scope.get("app"), "internal_error")
+            body = Error(code="internal_error", message="internal error", request_id=rid)
+            response = JSONResponse(body.model_dump(mode="json"), status_code=500)
+            await response(scope, receive, send)

@@ -1,0 +1,110 @@
+"""Prometheus metrics of one app (its own registry, so that several apps can live in one test
+process) and the middleware that counts requests, assigns request ids and times them."""
+
+from __future__ import annotations
+
+import re
+import time
+import uuid
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+from starlette.datastructures import MutableHeaders
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+_SECONDS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300)
+_REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+
+
+class Metrics:
+    """The service's metrics; names are prefixed ``isomarch_``."""
+
+    content_type = CONTENT_TYPE_LATEST
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.requests = Counter(
+            "isomarch_http_requests", "HTTP requests answered", ["method", "route", "status"],
+            registry=r,
+        )
+        self.request_seconds = Histogram(
+            "isomarch_http_request_seconds", "HTTP request wall time", ["method", "route"],
+            buckets=_SECONDS, registry=r,
+        )
+        self.errors = Counter(
+            "isomarch_errors", "Error responses by error code", ["code"], registry=r
+        )
+        self.renders = Counter(
+            "isomarch_renders", "Renders by outcome (ok, timeout, failed)", ["outcome"],
+            registry=r,
+        )
+        self.render_seconds = Histogram(
+            "isomarch_render_seconds",
+            "Render stage times: queue (waiting for a device), prep, render, encode, total",
+            ["stage"], buckets=_SECONDS, registry=r,
+        )
+        self.corners = Counter(
+            "isomarch_corners_evaluated", "Grid corners evaluated by the field kernel",
+            registry=r,
+        )
+        self.queue_depth = Gauge(
+            "isomarch_render_queue_depth", "Renders waiting for a device", registry=r
+        )
+        self.running = Gauge(
+            "isomarch_renders_running", "Renders on a device now", registry=r
+        )
+        self.capacity = Gauge(
+            "isomarch_render_capacity", "Renders accepted at once (devices + queue places)",
+            registry=r,
+        )
+
+    def exposition(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+class ObserveMiddleware:
+    """Gives each request an id (X-Request-Id, kept from the client when sane) and counts it.
+
+    The route label is the matched route's template ("/v1/render"), or "unmatched", so that the
+    label set stays bounded whatever paths clients send.
+    """
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        given = next((v for k, v in scope["headers"] if k == b"x-request-id"), b"")
+        given_s = given.decode("latin-1")
+        rid = given_s if _REQUEST_ID.match(given_s) else uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        t0 = time.perf_counter()
+        status = 500
+
+        async def send_wrapper(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                headers = MutableHeaders(scope=message)
+                headers["X-Request-Id"] = rid
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            route = scope.get("route")
+            label = getattr(route, "path", None) or "unmatched"
+            method = scope.get("method", "")
+            self.metrics.requests.labels(method, label, str(status)).inc()
+            self.metrics.request_seconds.labels(method, label).observe(time.perf_counter() - t0)
+

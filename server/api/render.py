@@ -1,0 +1,382 @@
+"""The render resource: ``POST /v1/render`` (a frame) and ``POST /v1/render/check`` (its cost).
+
+Both take the same body and refuse the same scenes, so a client can ask check first and know
+that the render will be accepted. The order of the gates is the order of their cost: auth, body
+size and media type while reading, the scene model, the cheap limits (pixels, vertices, march
+steps), then the grid-cell limit from the renderer's estimate, and only then the queue.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from typing import Any
+
+import anyio
+from fastapi import APIRouter, Request, Response
+from pydantic import ValidationError
+
+from ..render.scene import Channel, Scene
+from .deps import Service, ServiceDep
+from .errors import ApiError, validation_api_error
+from .meshfile import MeshFileError, TooManyVertices, read_vertices
+from .pool import Deadline, QueueFull, RendererLike, RenderTimedOut
+from .schemas import Error, Limits, RenderCheck
+from .security import Authorized
+from .uploads import BodyLimits, SceneUpload, read_scene_upload
+
+log = logging.getLogger("isomarch.server.api")
+
+router = APIRouter(prefix="/v1", tags=["render"], dependencies=[Authorized])
+
+EXR_MEDIA_TYPE = "image/x-exr"
+
+#: frame.stats keys written as their own response headers (all of them are also in
+#: X-Isomarch-Stats, as one JSON object).
+STAT_HEADERS = {
+    "device": "X-Isomarch-Device",
+    "method": "X-Isomarch-Method",
+    "prep_s": "X-Isomarch-Prep-Seconds",
+    "render_s": "X-Isomarch-Render-Seconds",
+    "total_s": "X-Isomarch-Total-Seconds",
+    "corners_evaluated": "X-Isomarch-Corners-Evaluated",
+    "corners_dense": "X-Isomarch-Corners-Dense",
+    "bricks_kept": "X-Isomarch-Bricks-Kept",
+    "kernel_spec": "X-Isomarch-Kernel-Spec",
+}
+
+SCENE_REQUEST_BODY: dict[str, Any] = {
+    "required": True,
+    "description": "The scene document (application/json), or a multipart body with the scene "
+    "document in part 'scene' and an OBJ or PLY file in part 'mesh' whose vertices replace "
+    "mesh.vertices (faces are ignored).",
+    "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/Scene"}},
+        "multipart/form-data": {
+            "schema": {
+                "type": "object",
+                "required": ["scene"],
+                "properties": {
+                    "scene": {"$ref": "#/components/schemas/Scene"},
+                    "mesh": {
+                        "type": "string",
+                        "format": "binary",
+                        "description": "OBJ ('v x y z' lines) or PLY (ascii or binary) file",
+                    },
+                },
+            },
+            "encoding": {
+                "scene": {"contentType": "application/json"},
+                "mesh": {"contentType": "application/octet-stream"},
+            },
+        },
+    },
+}
+
+
+def _error(description: str, headers: dict[str, Any] | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {"model": Error, "description": description}
+    if headers:
+        out["headers"] = headers
+    return out
+
+
+def _header(description: str, type_: str = "string") -> dict[str, Any]:
+    return {"description": description, "schema": {"type": type_}}
+
+
+COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
+    400: _error("The body cannot be read (bad Content-Length, broken multipart)."),
+    401: _error(
+        "The service has a token and the request does not carry it.",
+        {"WWW-Authenticate": _header("Bearer")},
+    ),
+    413: _error(
+        "The body, the scene part or the mesh file is over its size limit "
+        "(field and limit name which)."
+    ),
+    415: _error("The Content-Type is neither application/json nor multipart/form-data."),
+    422: _error(
+        "The scene is invalid or over a limit: field names the offending field "
+        "(e.g. camera.width), limit and setting the bound."
+    ),
+    500: _error("An unexpected error; the body carries only the request id."),
+}
+
+RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "description": "The frame: an OpenEXR file (scanline, float32 channels R, G, B, A, Z "
+        "and those asked for in render.channels). Render statistics are in the headers.",
+        "content": {EXR_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+        "headers": {
+            "ETag": _header("content hash of the EXR file"),
+            "X-Isomarch-Stats": _header("every render statistic, as one JSON object"),
+            "X-Isomarch-Queue-Seconds": _header("time spent waiting for a device", "number"),
+            "X-Isomarch-Encode-Seconds": _header("time spent writing the EXR file", "number"),
+            "X-Isomarch-Device": _header("the OpenCL device that rendered the frame"),
+            "X-Isomarch-Method": _header("'grid' or 'march'"),
+            "X-Isomarch-Prep-Seconds": _header("host and device preparation time", "number"),
+            "X-Isomarch-Render-Seconds": _header("time in the render kernels", "number"),
+            "X-Isomarch-Total-Seconds": _header("the renderer's whole time", "number"),
+            "X-Isomarch-Corners-Evaluated": _header(
+                "field evaluations at grid corners (0 for march)", "integer"
+            ),
+            "X-Isomarch-Corners-Dense": _header(
+                "corners a dense grid would have evaluated", "integer"
+            ),
+            "X-Isomarch-Bricks-Kept": _header("grid bricks the surface may cross", "integer"),
+            "X-Isomarch-Kernel-Spec": _header("the -D defines of the kernel variant used"),
+        },
+    },
+    **COMMON_ERRORS,
+    503: _error(
+        "Every device is busy and the queue is full (or the wait passed queue_timeout_s). "
+        "Retry after the number of seconds in Retry-After.",
+        {"Retry-After": _header("seconds to wait before retrying", "integer")},
+    ),
+    504: _error(
+        "The render ran past its time budget (setting render_timeout_s; limit gives it) and was "
+        "stopped between kernel launches. The service goes on serving; lower the image size or "
+        "the quality, or use /v1/render/check to see the cost."
+    ),
+}
+
+CHECK_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"description": "The scene would be accepted; this is what rendering it costs."},
+    **COMMON_ERRORS,
+}
+
+
+# -- the gates
+def _body_limits(svc: Service) -> BodyLimits:
+    s = svc.settings
+    return BodyLimits(s.max_body_bytes, s.max_scene_bytes, s.max_mesh_file_bytes)
+
+
+def _limit_error(field: str, message: str, limit: int, setting: str) -> ApiError:
+    return ApiError(
+        422,
+        "limit_exceeded",
+        f"{message} is over the limit of {limit} (setting {setting})",
+        field=field,
+        limit=limit,
+        setting=setting,
+    )
+
+
+def build_scene(upload: SceneUpload, max_vertices: int) -> Scene:
+    """The validated scene; an uploaded mesh file's vertices replace mesh.vertices."""
+    try:
+        if upload.mesh_file is None:
+            return Scene.model_validate_json(upload.scene_json, strict=True)
+        try:
+            doc = json.loads(upload.scene_json)
+        except (ValueError, UnicodeDecodeError):
+            raise ApiError(
+                422, "validation_error", "the scene part is not valid JSON", field="scene"
+            ) from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("mesh", {}), dict):
+            raise ApiError(
+                422,
+                "validation_error",
+                "the scene part must be a JSON object whose mesh (if given) is an object",
+                field="scene",
+            )
+        try:
+            vertices = read_vertices(upload.mesh_file, max_vertices)
+        except TooManyVertices as exc:
+            raise _limit_error(
+                "mesh.vertices", f"{exc.count} vertices", max_vertices, "max_vertices"
+            ) from None
+        except MeshFileError as exc:
+            raise ApiError(422, "validation_error", str(exc), field="mesh") from None
+        doc.setdefault("mesh", {})["vertices"] = vertices.tolist()
+        return Scene.model_validate_json(json.dumps(doc), strict=True)
+    except ValidationError as exc:
+        raise validation_api_error(exc) from None
+
+
+def check_cheap_limits(scene: Scene, svc: Service) -> None:
+    s = svc.settings
+    cam = scene.camera
+    pixels = cam.width * cam.height
+    if pixels > s.max_pixels:
+        raise _limit_error(
+            "camera",
+            f"camera.width * camera.height = {cam.width} * {cam.height} = {pixels} pixels",
+            s.max_pixels,
+            "max_pixels",
+        )
+    n = len(scene.mesh.vertices)
+    if n > s.max_vertices:
+        raise _limit_error("mesh.vertices", f"{n} vertices", s.max_vertices, "max_vertices")
+    if scene.render.method == "march" and scene.render.march.steps > s.max_march_steps:
+        raise _limit_error(
+            "render.march.steps",
+            f"render.march.steps = {scene.render.march.steps}",
+            s.max_march_steps,
+            "max_march_steps",
+        )
+
+
+def check_cost_limits(scene: Scene, estimate: dict[str, Any], svc: Service) -> None:
+    cells = estimate.get("cells_dense")
+    limit = svc.settings.max_grid_cells
+    if scene.render.method == "grid" and isinstance(cells, int) and cells > limit:
+        shape = "x".join(str(c) for c in estimate.get("grid_shape") or ())
+        raise _limit_error(
+            "render.grid.resolution",
+            f"render.grid.resolution = {scene.render.grid.resolution} gives a grid of "
+            f"{shape or cells} = {cells} cells, which",
+            limit,
+            "max_grid_cells",
+        )
+
+
+async def _admit(request: Request, svc: Service) -> tuple[Scene, dict[str, Any]]:
+    """Every gate up to the queue; the scene and the renderer's cost estimate."""
+    upload = await read_scene_upload(request, _body_limits(svc))
+    scene = build_scene(upload, svc.settings.max_vertices)
+    check_cheap_limits(scene, svc)
+    estimate = await anyio.to_thread.run_sync(svc.pool.renderers[0].estimate, scene)
+    check_cost_limits(scene, estimate, svc)
+    return scene, estimate
+
+
+def output_channels(scene: Scene) -> list[str]:
+    out = ["R", "G", "B", "A", "Z"]
+    for ch in scene.render.channels:
+        if ch in (Channel.N, Channel.P):
+            out += [f"{ch.value}.X", f"{ch.value}.Y", f"{ch.value}.Z"]
+        else:
+            out.append(ch.value)
+    return out
+
+
+def _header_value(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return "".join(c if 32 <= ord(c) < 127 else "?" for c in str(v))[:200]
+
+
+def stats_headers(stats: dict[str, Any]) -> dict[str, str]:
+    headers = {
+        name: _header_value(stats[key]) for key, name in STAT_HEADERS.items() if key in stats
+    }
+    headers["X-Isomarch-Stats"] = json.dumps(
+        stats, separators=(",", ":"), default=str, ensure_ascii=True, allow_nan=False
+    ) if _finite_json(stats) else json.dumps({k: str(v) for k, v in stats.items()})
+    return headers
+
+
+def _finite_json(stats: dict[str, Any]) -> bool:
+    try:
+        json.dumps(stats, default=str, allow_nan=False)
+    except ValueError:
+        return False
+    return True
+
+
+# -- the routes
+@router.post(
+    "/render",
+    operation_id="renderFrame",
+    summary="Render one frame of a scene to an OpenEXR file",
+    response_class=Response,
+    responses=RENDER_RESPONSES,
+    openapi_extra={"requestBody": SCENE_REQUEST_BODY},
+)
+async def render_frame(request: Request, svc: ServiceDep) -> Response:
+    scene, _ = await _admit(request, svc)
+    settings = svc.settings
+    m = svc.metrics
+
+    def work(renderer: RendererLike, cancel: Deadline) -> tuple[dict[str, Any], bytes, float]:
+        frame = renderer.render(scene, cancel=cancel)
+        t = time.perf_counter()
+        exr = frame.to_exr()
+        return dict(frame.stats), exr, time.perf_counter() - t
+
+    try:
+        (stats, exr, encode_s), job = await svc.pool.render(
+            work, budget_s=settings.render_timeout_s, grace_s=settings.render_grace_s
+        )
+    except QueueFull as exc:
+        raise ApiError(
+            503,
+            "queue_full",
+            f"{exc.reason}; retry after {exc.retry_after_s} s",
+            limit=svc.pool.capacity,
+            setting="queue_size",
+            headers={"Retry-After": str(exc.retry_after_s)},
+        ) from None
+    except RenderTimedOut as exc:
+        m.renders.labels("timeout").inc()
+        how = "stopped" if exc.stopped else "abandoned (its last kernel is still running)"
+        raise ApiError(
+            504,
+            "render_timeout",
+            f"the render was {how} after {exc.elapsed_s:.3f} s: over its time budget of "
+            f"{exc.budget_s:g} s. Lower camera size or quality; POST /v1/render/check "
+            "reports the cost",
+            limit=exc.budget_s,
+            setting="render_timeout_s",
+        ) from None
+    except Exception:
+        m.renders.labels("failed").inc()
+        log.exception("render failed (request %s)", getattr(request.state, "request_id", "?"))
+        raise ApiError(500, "render_failed", "the render failed on the device") from None
+
+    m.renders.labels("ok").inc()
+    m.render_seconds.labels("queue").observe(job.queue_s)
+    m.render_seconds.labels("encode").observe(encode_s)
+    for stage in ("prep", "render", "total"):
+        v = stats.get(f"{stage}_s")
+        if isinstance(v, int | float):
+            m.render_seconds.labels(stage).observe(float(v))
+    corners = stats.get("corners_evaluated")
+    if isinstance(corners, int) and corners >= 0:
+        m.corners.inc(corners)
+
+    headers = stats_headers(stats)
+    headers["X-Isomarch-Queue-Seconds"] = f"{job.queue_s:.6g}"
+    headers["X-Isomarch-Encode-Seconds"] = f"{encode_s:.6g}"
+    headers["ETag"] = '"' + hashlib.sha256(exr).hexdigest()[:32] + '"'
+    return Response(content=exr, media_type=EXR_MEDIA_TYPE, headers=headers)
+
+
+@router.post(
+    "/render/check",
+    operation_id="checkRender",
+    summary="Validate a scene and report what rendering it would cost, without rendering",
+    response_model=RenderCheck,
+    responses=CHECK_RESPONSES,
+    openapi_extra={"requestBody": SCENE_REQUEST_BODY},
+)
+async def check_render(request: Request, svc: ServiceDep) -> RenderCheck:
+    scene, est = await _admit(request, svc)
+    grid = scene.render.method == "grid"
+    shape = est.get("grid_shape")
+    mem = est.get("memory_bytes_estimate")
+    spec = est.get("kernel_spec")
+    return RenderCheck(
+        ok=True,
+        method=scene.render.method,
+        width=scene.camera.width,
+        height=scene.camera.height,
+        pixels=scene.camera.width * scene.camera.height,
+        vertices=len(scene.mesh.vertices),
+        cells=int(est["cells_dense"]) if grid and "cells_dense" in est else None,
+        grid_shape=[int(c) for c in shape] if grid and shape is not None else None,
+        memory_bytes_estimate=int(mem) if mem is not None else None,
+        kernel_spec=_jsonable(spec) if isinstance(spec, dict) else {"spec": _jsonable(spec)},
+        channels=output_channels(scene),
+        limits=Limits(**svc.settings.public_limits()),
+    )
+
+
+def _jsonable(v: Any) -> Any:
+    """A JSON-safe copy (enums, tuples, numpy scalars, dataclass-ish objects to plain values)."""
+    return json.loads(json.dumps(v, default=lambda o: getattr(o, "value", str(o))))

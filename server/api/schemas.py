@@ -1,0 +1,129 @@
+"""Response bodies of the HTTP API (the request body is the scene model of render/scene.py).
+
+Every error of every endpoint has the one :class:`Error` body; openapi.yaml carries these models
+as components and tests/contract/ keeps the two in agreement.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+ErrorCode = Literal[
+    "bad_request",
+    "validation_error",
+    "limit_exceeded",
+    "payload_too_large",
+    "unsupported_media_type",
+    "unauthorized",
+    "not_found",
+    "method_not_allowed",
+    "queue_full",
+    "render_timeout",
+    "render_failed",
+    "internal_error",
+]
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class FieldError(_Body):
+    """One problem with one field of the request."""
+
+    field: str | None = Field(
+        description="dotted path of the field in the scene document (pydantic's loc joined "
+        "with '.', e.g. 'camera.width'); null for the document as a whole"
+    )
+    message: str
+    type: str = Field(description="machine-readable kind, e.g. 'less_than_equal'")
+    limit: int | float | str | None = Field(
+        default=None, description="the bound that was violated, where there is one"
+    )
+
+
+class Error(_Body):
+    """The body of every 4xx and 5xx response."""
+
+    code: ErrorCode = Field(description="machine-readable error kind")
+    message: str = Field(description="what went wrong and, where possible, how to fix it")
+    field: str | None = Field(
+        default=None, description="the offending field (the first one, when there are several)"
+    )
+    limit: int | float | str | None = Field(default=None, description="the limit exceeded")
+    setting: str | None = Field(
+        default=None, description="the service setting that sets that limit, e.g. 'max_pixels'"
+    )
+    errors: list[FieldError] = Field(
+        default_factory=list, description="every field error found (validation errors)"
+    )
+    request_id: str | None = Field(default=None, description="the X-Request-Id of the request")
+
+
+class Limits(_Body):
+    """The limits this service enforces before a render is queued."""
+
+    max_pixels: int
+    max_vertices: int
+    max_grid_cells: int
+    max_march_steps: int
+    max_mesh_file_bytes: int
+    max_body_bytes: int
+    max_scene_bytes: int
+
+
+class QueueState(_Body):
+    """Renders on the devices and waiting for one."""
+
+    devices: int = Field(description="renderers, one render at a time each")
+    running: int
+    waiting: int
+    capacity: int = Field(description="running plus waiting renders accepted; beyond it: 503")
+
+
+class Health(_Body):
+    """Liveness and readiness of the service."""
+
+    status: Literal["ok"]
+    version: str
+    queue: QueueState
+    limits: Limits
+    render_timeout_s: float
+
+
+class Device(_Body):
+    """One OpenCL device visible to the service."""
+
+    platform: str
+    device: str
+    type: str = Field(description="OpenCL device type, e.g. 'CPU' or 'GPU'")
+    selected: bool = Field(description="whether a renderer of this service runs on it")
+
+
+class DeviceList(_Body):
+    """The OpenCL devices visible to the service."""
+
+    devices: list[Device]
+
+
+class RenderCheck(_Body):
+    """What a render of the scene would cost, without rendering it."""
+
+    ok: Literal[True] = Field(
+        description="always true: a scene that a render would refuse gets that render's error"
+    )
+    method: str = Field(description="'grid' or 'march'")
+    width: int
+    height: int
+    pixels: int
+    vertices: int
+    cells: int | None = Field(description="dense grid cells (grid method); null for march")
+    grid_shape: list[int] | None = Field(description="cells along x, y, z; null for march")
+    memory_bytes_estimate: int | None = Field(description="device memory the render needs")
+    kernel_spec: dict[str, Any] = Field(
+        description="the compile-time facts that select the kernel variant for this scene"
+    )
+    channels: list[str] = Field(description="EXR channels the frame would have")
+    limits: Limits

@@ -1,0 +1,122 @@
+"""The one place that wires the service: settings -> renderers -> queue -> routes.
+
+``create_app(settings)`` builds the renderers (one OpenCL context each, made once here, never
+per request), the bounded render queue in front of them, the metrics registry and the routers.
+Tests may hand in renderers they already hold, so that one OpenCL context serves many apps.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator, Callable, Sequence
+from contextlib import asynccontextmanager
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+import anyio
+from fastapi import FastAPI
+
+from .api import devices, health, metrics, render
+from .api.deps import Service
+from .api.errors import CatchAllMiddleware, install_handlers
+from .api.observe import Metrics, ObserveMiddleware
+from .api.openapi import install_openapi
+from .api.pool import RendererLike, RenderPool
+from .render.scene import Scene
+from .settings import Settings
+
+log = logging.getLogger("isomarch.server")
+
+#: A frame small enough to render in milliseconds: compiles the default kernel at start-up.
+WARMUP_SCENE: dict[str, Any] = {
+    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
+    "field": {"falloff": "soft", "threshold": 0.3},
+    "camera": {"position": [0, 0, 4], "look_at": [0, 0, 0], "fov_y_deg": 40,
+               "width": 8, "height": 6},
+    "render": {"grid": {"resolution": 16}},
+}
+
+
+def _version() -> str:
+    try:
+        return version("isomarch")
+    except PackageNotFoundError:  # pragma: no cover - running from a bare source tree
+        return "0.0.0"
+
+
+def _device_name(renderer: Any) -> str | None:
+    """'platform: device' of a renderer, the way GET /v1/devices matches them."""
+    dev = getattr(renderer, "device", None)
+    try:
+        return f"{dev.platform.name}: {dev.name.strip()}"  # type: ignore[union-attr]
+    except AttributeError:
+        name = getattr(renderer, "device_name", None)
+        return name if isinstance(name, str) else None
+
+
+def create_app(
+    settings: Settings | None = None,
+    *,
+    renderers: Sequence[RendererLike] | None = None,
+    list_devices: Callable[[], list[dict[str, Any]]] | None = None,
+) -> FastAPI:
+    """The ASGI app for ``settings`` (built from the environment when not given)."""
+    settings = settings if settings is not None else Settings()
+    from .render import engine  # the OpenCL side, imported only by whoever serves
+
+    if renderers is None:
+        renderers = [engine.Renderer(device=selector) for selector in settings.devices]
+    pool = RenderPool(
+        renderers,
+        queue_size=settings.queue_size,
+        queue_timeout_s=settings.queue_timeout_s,
+        cancelled=engine.RenderCancelled,
+    )
+    m = Metrics()
+    m.capacity.set(pool.capacity)
+
+    def _gauges(p: RenderPool) -> None:
+        m.queue_depth.set(p.waiting)
+        m.running.set(p.running)
+
+    pool.on_change = _gauges
+    service = Service(
+        settings=settings,
+        pool=pool,
+        metrics=m,
+        list_devices=list_devices or engine.list_devices,
+        selected_devices=[n for n in map(_device_name, renderers) if n],
+        version=_version(),
+    )
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        pool.start()
+        if settings.warmup:
+            scene = Scene.model_validate(WARMUP_SCENE)
+            for r in pool.renderers:
+                await anyio.to_thread.run_sync(lambda r=r: r.render(scene).to_exr())
+            log.info("warm-up render done on %d renderer(s)", len(pool.renderers))
+        try:
+            yield
+        finally:
+            pool.stop()
+
+    app = FastAPI(
+        title="isomarch",
+        version=service.version,
+        lifespan=lifespan,
+        docs_url="/docs",
+        redoc_url=None,
+    )
+    app.state.service = service
+    app.state.metrics = m
+    app.state.token = settings.token.get_secret_value() if settings.token else None
+    install_handlers(app)
+    for module in (render, health, devices, metrics):
+        app.include_router(module.router)
+    install_openapi(app)
+    # Last added is outermost: ids and counting see every response, the 500 catch-all included.
+    app.add_middleware(CatchAllMiddleware)
+    app.add_middleware(ObserveMiddleware, metrics=m)
+    return app
