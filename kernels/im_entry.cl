@@ -176,19 +176,8 @@ inline float im_march_cell(const im_field_t *fld, im_ray_t r, const float c[8], 
             }
             *cost += bisect_iters;
             float t = 0.5f * (lo + hi);
-            if (refine_iters > 0) {
-                /* the true root is near the interpolant's: find a bracket of g among
-                 * sa <= lo <= hi <= sb, nearest first, and polish it on F itself */
-                float gsa = im_g(fld, r, sa), glo = im_g(fld, r, lo);
-                float ghi = im_g(fld, r, hi), gsb = im_g(fld, r, sb);
-                *cost += 4;
-                if ((gsa > 0.0f) != (glo > 0.0f))
-                    t = im_illinois(fld, r, sa, lo, gsa, glo, refine_iters, cost);
-                else if ((glo > 0.0f) != (ghi > 0.0f))
-                    t = im_illinois(fld, r, lo, hi, glo, ghi, refine_iters, cost);
-                else if ((ghi > 0.0f) != (gsb > 0.0f))
-                    t = im_illinois(fld, r, hi, sb, ghi, gsb, refine_iters, cost);
-            }
+            if (refine_iters > 0)
+                t = im_refine_true(fld, r, t, in_lo, 0.5f * (sb - sa), refine_iters, cost);
             return t;
         }
         fa = fb;

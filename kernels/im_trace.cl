@@ -45,6 +45,33 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
     return (c >= a && c <= b) ? c : 0.5f * (a + b);
 }
 
+/* Moves the interpolant's root t to the true field's. The interpolant differs from F by up to
+ * its interpolation error, so the true root may lie on either side of t and outside the
+ * substep's bracket: search outward from t, doubling the step (first step `step`, six
+ * doublings cover 64 times it), towards the side the sign of F at t points to, then polish
+ * the bracket by regula falsi. Keeps t if F shows no sign change nearby (a sub-cell feature of
+ * the interpolant only). `before` is the sign (1 inside) of the ray before the crossing. */
+inline float im_refine_true(const im_field_t *fld, im_ray_t r, float t, int before, float step,
+                            int iters, int *cost)
+{
+    float gt = im_g(fld, r, t);
+    ++*cost;
+    float dir = (gt > 0.0f) == before ? 1.0f : -1.0f;
+    float a = t, ga = gt;
+    for (int k = 0; k < 7; ++k) {
+        float b = t + dir * step;
+        float gb = im_g(fld, r, b);
+        ++*cost;
+        if ((gb > 0.0f) != (ga > 0.0f))
+            return dir > 0.0f ? im_illinois(fld, r, a, b, ga, gb, iters, cost)
+                              : im_illinois(fld, r, b, a, gb, ga, iters, cost);
+        a = b;
+        ga = gb;
+        step *= 2.0f;
+    }
+    return t;
+}
+
 /* Bisection on the true field in [a, b], ga the value at a. Returns the bracket's midpoint. */
 inline float im_bisect_field(const im_field_t *fld, im_ray_t r, float a, float b, float ga,
                              int iters, int *cost)

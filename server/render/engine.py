@@ -75,8 +75,8 @@ class GridState:
     table: np.ndarray  # (nbz, nby, nbx) int32 slot or -1
     kept: np.ndarray  # (K,3) bricks whose corners were evaluated
     alive: np.ndarray  # (K,) bool
-    visited: int  # bricks classified by the front
-    waves: int
+    visited: int  # boxes (octree) or bricks (vertex front) classified
+    waves: int  # octree levels or breadth-first waves
     corners_dev: cl.Buffer | None
 
 
@@ -225,8 +225,55 @@ class Renderer:
         return prep, spec, built
 
     # ---------------------------------------------------------------- stages 2-3: the grid
-    def _front(self, built: BuiltProgram, fargs: list, prep: P.FieldPrep, lat: P.Lattice,
-               bins: P.Bins, cancel: Callable[[], bool] | None) -> GridState:
+    def _front(self, scene: Scene, spec: KernelSpec, built: BuiltProgram, fargs: list,
+               prep: P.FieldPrep, lat: P.Lattice, bins: P.Bins,
+               cancel: Callable[[], bool] | None) -> GridState:
+        if scene.render.grid.front == "vertex":
+            return self._front_vertex(built, fargs, prep, lat, bins, cancel)
+        return self._front_octree(scene, spec, built, fargs, prep, lat, bins, cancel)
+
+    def _front_octree(self, scene: Scene, spec: KernelSpec, built: BuiltProgram, fargs: list,
+                      prep: P.FieldPrep, lat: P.Lattice, bins: P.Bins,
+                      cancel: Callable[[], bool] | None) -> GridState:
+        """The front run coarse to fine: from one box holding the whole grid, each box that
+        the surface may cross is split into 8 and its children tested, down to bricks. Boxes
+        with F < T everywhere (empty space) and F > T everywhere (deep inside) are dropped
+        whole. Complete: a box holding any point of the surface always passes the test."""
+        nb = np.asarray(lat.bricks, dtype=np.int64)
+        top = max(int(math.ceil(math.log2(max(int(nb.max()), 1)))), 0)
+        frontier = np.zeros((1, 3), dtype=np.int64)
+        visited = 0
+        levels = 0
+        kept = np.zeros((0, 3), dtype=np.int64)
+        for level in range(top, -1, -1):
+            if cancel is not None and cancel():
+                raise RenderCancelled("cancelled during grid preparation")
+            span = 1 << level  # bricks per box edge
+            if span >= bins.bin_bricks and span > 1:
+                lvl_bins = P.build_bins(prep, lat, k=span)
+                lvl_args = self._field_args(scene, spec, prep, lvl_bins)
+                per_bin = 1
+            else:
+                lvl_args, per_bin = fargs, bins.bin_bricks // span
+            cls = self._classify(built, lvl_args, frontier, lat.brick_size * span, per_bin,
+                                 prep.noise_range)
+            visited += frontier.shape[0]
+            levels += 1
+            crossing = frontier[cls == 2]
+            if level == 0:
+                kept = crossing
+                break
+            child = (crossing[:, None, :] * 2 + P.CHILDREN[None]).reshape(-1, 3)
+            frontier = child[np.all(child * (span // 2) < nb, axis=1)]
+            if frontier.shape[0] == 0:
+                break
+        return self._corners(built, fargs, lat, bins, kept, visited, levels)
+
+    def _front_vertex(self, built: BuiltProgram, fargs: list, prep: P.FieldPrep,
+                      lat: P.Lattice, bins: P.Bins,
+                      cancel: Callable[[], bool] | None) -> GridState:
+        """The 2005 note's front: breadth-first from the bricks holding vertices, through
+        bricks whose bound on F reaches T."""
         nb = np.asarray(lat.bricks, dtype=np.int64)
         visited = np.zeros(int(np.prod(nb)), dtype=bool)
 
@@ -299,7 +346,7 @@ class Renderer:
             lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
             bins = P.build_bins(prep, lat)
             fargs = self._field_args(scene, spec, prep, bins)
-            grid = self._front(built, fargs, prep, lat, bins, cancel)
+            grid = self._front(scene, spec, built, fargs, prep, lat, bins, cancel)
             self.queue.finish()
             return prep, grid
 
@@ -371,17 +418,18 @@ class Renderer:
         t = time.perf_counter()
         grid = None
         if spec.method == "grid":
-            grid = self._front(built, fargs, prep, lat, bins, cancel)
+            grid = self._front(scene, spec, built, fargs, prep, lat, bins, cancel)
             self.queue.finish()
             n_alive = int(grid.alive.sum())
             stats.update(
                 grid_shape="x".join(str(c) for c in lat.cells),
                 cell_size=lat.cell,
                 bricks_dense=int(np.prod(lat.bricks)),
-                bricks_visited=grid.visited,
+                front_boxes_tested=grid.visited,
                 bricks_kept=int(grid.kept.shape[0]),
                 bricks_alive=n_alive,
-                front_waves=grid.waves,
+                front_levels=grid.waves,
+                front=scene.render.grid.front,
                 corners_evaluated=int(grid.kept.shape[0]) * (BRICK + 1) ** 3,
                 corners_dense=lat.dense_corners(),
                 grid_bytes=int(grid.kept.shape[0]) * (BRICK + 1) ** 3 * 4 + grid.table.nbytes,

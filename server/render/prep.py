@@ -188,18 +188,22 @@ def _bin_ranges(prep: FieldPrep, size: float, dims: np.ndarray) -> tuple[np.ndar
     return lo, hi
 
 
-def build_bins(prep: FieldPrep, lat: Lattice) -> Bins:
-    """Bins aligned to whole bricks, as fine as the entry budget allows."""
+def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None) -> Bins:
+    """Bins of k bricks a side, aligned to whole bricks. Without k, the finest power of two
+    that the entry budget allows."""
     n = prep.pos.shape[0]
     nb = np.asarray(lat.bricks, dtype=np.int64)
-    k = 1
+    fixed = k is not None
+    k = k or 1
     while True:
         dims = -(-nb // k)
         size = k * lat.brick_size
         lo, hi = _bin_ranges(prep, size, dims)
         counts = np.prod(np.maximum(hi - lo + 1, 0), axis=1)
         entries = int(counts.sum())
-        if (entries <= MAX_BIN_ENTRIES and int(np.prod(dims)) <= MAX_BINS) or np.all(dims == 1):
+        if fixed or np.all(dims == 1):
+            break
+        if entries <= MAX_BIN_ENTRIES and int(np.prod(dims)) <= MAX_BINS:
             break
         k *= 2
     nbins = int(np.prod(dims))
@@ -246,7 +250,10 @@ def seed_bricks(prep: FieldPrep, lat: Lattice) -> np.ndarray:
     return np.unique(b[ok], axis=0)
 
 
-#: the 26 neighbours of a brick
+#: the 8 children of an octree box, and the 26 neighbours of a brick
+CHILDREN = np.array(
+    [(x, y, z) for z in (0, 1) for y in (0, 1) for x in (0, 1)], dtype=np.int64
+)
 NEIGHBOURS = np.array(
     [(x, y, z) for z in (-1, 0, 1) for y in (-1, 0, 1) for x in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
     dtype=np.int64,

@@ -99,7 +99,7 @@ class ProgramCache:
     #: kernels per method
     KERNELS = {
         "grid": ("im_classify_bricks", "im_eval_corners", "im_alive_bricks", "im_render_grid"),
-        "march": ("im_render_march",),
+        "march": ("im_classify_bricks", "im_render_march"),
     }
 
     def __init__(self, ctx: cl.Context, cache_dir: str | None = None) -> None:

@@ -196,6 +196,13 @@ class GridSettings(_Model):
     substeps: Annotated[int, Field(ge=1, le=64)] = Field(
         default=4, description="samples of the trilinear interpolant per cell crossed"
     )
+    front: Literal["octree", "vertex"] = Field(
+        default="octree",
+        description="how bricks are found: 'octree' descends from the whole box through boxes "
+        "whose bound on F straddles T (complete); 'vertex' spreads from the bricks holding "
+        "vertices while the bound reaches T (the 2005 note's front; misses surfaces that rise "
+        "between weak vertices once cells are small)",
+    )
 
 
 class MarchSettings(_Model):
@@ -218,8 +225,8 @@ class RenderSettings(_Model):
         default=10, description="bisection steps on a bracketed sign change"
     )
     refine_iters: Annotated[int, Field(ge=0, le=32)] = Field(
-        default=4,
-        description="grid method: regula-falsi steps on the true field F inside the bracket "
+        default=8,
+        description="grid method: regula-falsi steps on the true field F around the root "
         "found on the interpolant (0: keep the interpolant's root)",
     )
     tail_cutoff: Annotated[float, Field(gt=0, le=1e-2, allow_inf_nan=False)] = Field(

@@ -1,0 +1,51 @@
+"""Comparison of a rendered Frame with the float64 reference, shared by the render tests."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from isomarch.server.render.engine import Frame
+from isomarch.server.render.reference import ReferenceImage
+
+
+@dataclass
+class Comparison:
+    coverage_disagree: float  # fraction of pixels
+    misses: int  # reference hit, frame missed
+    false_hits: int
+    depth_mean: float  # |Z - Z_ref| over pixels both hit, relative to `size`
+    depth_p99: float
+    depth_max: float
+    normal_p99_deg: float | None
+
+
+def compare(frame: Frame, ref: ReferenceImage, size: float) -> Comparison:
+    a = frame.channels["A"] > 0.5
+    both = a & ref.hit
+    derr = np.abs(frame.channels["Z"][both].astype(np.float64) - ref.depth[both]) / size
+    nerr = None
+    if "N.X" in frame.channels and both.any():
+        n = np.stack([frame.channels[f"N.{c}"] for c in "XYZ"], -1)[both].astype(np.float64)
+        nr = ref.normal[both]
+        ok = np.all(np.isfinite(nr), axis=1)
+        cos = np.clip(np.sum(n[ok] * nr[ok], axis=1), -1, 1)
+        nerr = float(np.percentile(np.degrees(np.arccos(cos)), 99)) if ok.any() else None
+    return Comparison(
+        coverage_disagree=float(np.mean(a != ref.hit)),
+        misses=int(np.sum(ref.hit & ~a)),
+        false_hits=int(np.sum(a & ~ref.hit)),
+        depth_mean=float(derr.mean()) if derr.size else 0.0,
+        depth_p99=float(np.percentile(derr, 99)) if derr.size else 0.0,
+        depth_max=float(derr.max()) if derr.size else 0.0,
+        normal_p99_deg=nerr,
+    )
+
+
+def scene_size(scene) -> float:
+    """The scale depth errors are relative to: the diagonal of the vertices' support box."""
+    pos, rad, _ = scene.mesh.arrays()
+    lo = (pos - rad[:, None]).min(0)
+    hi = (pos + rad[:, None]).max(0)
+    return float(np.linalg.norm(hi - lo))

@@ -1,0 +1,258 @@
+"""The OpenCL renderer (both methods) against the float64 reference, conventions, edge cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from isomarch.server.render.engine import RenderCancelled
+from isomarch.server.render.reference import render_reference
+from isomarch.server.render.scene import Scene
+
+from .helpers import compare, scene_size
+
+MINIMAL = {
+    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
+    "field": {"falloff": "soft", "threshold": 0.3,
+              "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2}},
+    "camera": {"position": [0, 0, 4], "look_at": [0, 0, 0], "fov_y_deg": 40,
+               "width": 640, "height": 480},
+}
+
+
+def make(doc: dict, **render) -> Scene:
+    d = {**doc, "render": {**doc.get("render", {}), **render}}
+    return Scene.model_validate(d)
+
+
+def small(doc: dict, w: int = 96, h: int = 72) -> dict:
+    return {**doc, "camera": {**doc["camera"], "width": w, "height": h}}
+
+
+@pytest.mark.parametrize("method", ["grid", "march"])
+def test_minimal_document_matches_reference(renderer, method):
+    scene = make(small(MINIMAL, 200, 150), method=method)
+    frame = renderer.render(scene)
+    ref = render_reference(scene)
+    c = compare(frame, ref, scene_size(scene))
+    assert c.coverage_disagree <= 0.005  # the issue's 99.5% agreement
+    assert c.depth_p99 < 1e-4
+    for name, arr in frame.channels.items():
+        assert arr.shape == (150, 200) and arr.dtype == np.float32, name
+        assert np.all(np.isfinite(arr)), name
+
+
+FALLOFFS = {
+    "linear": {"radius": 0.9, "threshold": 0.3},
+    "soft": {"radius": 0.8, "threshold": 0.3},
+    "wyvill": {"radius": 0.8, "threshold": 0.3},
+    "blinn": {"radius": 0.7, "threshold": 0.3},
+    "inverse_square": {"radius": 0.25, "threshold": 0.5},
+}
+
+
+def falloff_doc(falloff: str, noise: bool) -> dict:
+    p = FALLOFFS[falloff]
+    doc = {
+        "mesh": {"vertices": [[-0.45, 0, 0], [0.45, 0.1, 0], [0, 0.5, -0.2]],
+                 "radius": p["radius"], "strength": [1.0, 0.8, -0.3]},
+        "field": {"falloff": falloff, "threshold": p["threshold"]},
+        "camera": {"position": [0.3, 0.4, 4], "look_at": [0, 0.1, 0], "fov_y_deg": 35,
+                   "width": 80, "height": 60},
+        "render": {"channels": ["N"]},
+    }
+    if noise:
+        doc["field"]["noise"] = {"amplitude": 0.25, "frequency": 2.0, "octaves": 2}
+    return doc
+
+
+@pytest.mark.parametrize("falloff", list(FALLOFFS))
+@pytest.mark.parametrize("noise", [False, True])
+@pytest.mark.parametrize("method", ["grid", "march"])
+def test_each_falloff_and_noise(pocl, falloff, noise, method):
+    scene = make(falloff_doc(falloff, noise), method=method)
+    frame = pocl.render(scene)
+    ref = render_reference(scene)
+    c = compare(frame, ref, scene_size(scene))
+    assert ref.hit.mean() > 0.05, "the test scene must show a surface"
+    assert c.coverage_disagree <= 0.01, c
+    assert c.depth_p99 < 2e-4, c
+    assert c.normal_p99_deg is not None and c.normal_p99_deg < 2.0, c
+    for arr in frame.channels.values():
+        assert np.all(np.isfinite(arr))
+
+
+def one_sphere(center=(0.0, 0.0, 0.0), w=64, h=48, **cam) -> dict:
+    return {
+        "mesh": {"vertices": [list(center)], "radius": 1.0},
+        "field": {"falloff": "soft", "threshold": 0.125},  # (1 - q)^3 = 1/8: q = 1/2
+        "camera": {"position": [0, 0, 5], "look_at": [0, 0, 0], "fov_y_deg": 30, "width": w,
+                   "height": h, **cam},
+    }
+
+
+def test_row_zero_is_the_top_and_columns_run_left_to_right(pocl):
+    up = pocl.render(make(one_sphere((0.0, 0.9, 0.0))))
+    rows = np.nonzero(up.channels["A"].any(axis=1))[0]
+    assert rows.mean() < 24  # the sphere above the axis is in the upper rows
+    right = pocl.render(make(one_sphere((0.9, 0.0, 0.0))))
+    cols = np.nonzero(right.channels["A"].any(axis=0))[0]
+    assert cols.mean() > 32
+
+
+def test_pixel_centres_and_depth_along_the_view_axis(pocl):
+    # odd width and height: the central pixel's centre is exactly on the optical axis
+    f = pocl.render(make(one_sphere(w=65, h=49), channels=["T", "P"]))
+    # the sphere is symmetric about the axis: coverage is mirror-symmetric about the centre
+    a = f.channels["A"]
+    assert np.array_equal(a, a[::-1, :]) and np.array_equal(a, a[:, ::-1])
+    r = np.sqrt(0.5)
+    assert abs(f.channels["Z"][24, 32] - (5 - r)) < 1e-5
+    assert abs(f.channels["T"][24, 32] - (5 - r)) < 1e-5
+    # off-axis: Z = t * dot(d, f) < t
+    j, i = np.nonzero(a)
+    k = np.argmax(np.abs(i - 32) + np.abs(j - 24))
+    assert f.channels["Z"][j[k], i[k]] < f.channels["T"][j[k], i[k]]
+    # P = position + t d lies on the sphere of radius sqrt(1/2)
+    p = np.stack([f.channels[f"P.{c}"] for c in "XYZ"], -1)[a > 0]
+    np.testing.assert_allclose(np.linalg.norm(p, axis=1), r, atol=1e-5)
+
+
+def test_background_is_documented_constant(pocl):
+    scene = make(one_sphere(), z_background=1e10)
+    f = pocl.render(scene)
+    miss = f.channels["A"] == 0
+    assert miss.any()
+    assert np.all(f.channels["Z"][miss] == np.float32(1e10))
+    assert np.all(f.channels["R"][miss] == 0)
+
+
+@pytest.mark.parametrize("method", ["grid", "march"])
+def test_camera_inside_sees_the_inside(pocl, method):
+    doc = one_sphere(w=32, h=24)
+    doc["camera"].update(position=[0.1, 0.0, 0.2], look_at=[0.1, 0.0, -1.0])
+    f = pocl.render(make(doc, method=method))
+    assert f.channels["A"].min() == 1.0
+    ref = render_reference(make(doc))
+    np.testing.assert_allclose(f.channels["Z"], ref.depth, atol=1e-4)
+
+
+def test_weak_vertices_surface_between_them_is_found(pocl):
+    """Each vertex alone stays below T, and F at each vertex stays below T; the surface rises
+    between them. A front that stopped where corners fall below T would miss it."""
+    doc = {
+        "mesh": {"vertices": [[-0.15, 0, 0], [0.15, 0, 0]], "radius": 1.0, "strength": 0.5},
+        "field": {"falloff": "soft", "threshold": 0.9},
+        "camera": {"position": [0, 0, 2], "look_at": [0, 0, 0], "fov_y_deg": 20,
+                   "width": 64, "height": 48},
+    }
+    scene = make(doc)
+    from isomarch.server.render.reference import field_value
+
+    assert np.all(field_value(np.array([[-0.15, 0, 0], [0.15, 0, 0]]), scene) < 0.9)
+    assert field_value(np.array([[0.0, 0, 0]]), scene)[0] > 0.9
+    # the lens is ~0.1 across: at resolution 32 (cells of 0.07) it is a sub-cell feature, so
+    # only the front is checked there: it must keep the brick at the lens's centre
+    prep, grid = pocl.prepare_grid(make(doc, grid={"resolution": 32}))
+    centre = np.floor((np.zeros(3) - prep.origin) / grid.lattice.brick_size).astype(int)
+    assert grid.table[centre[2], centre[1], centre[0]] >= 0
+    for res in (160, 640):
+        s = make(doc, grid={"resolution": res})
+        f = pocl.render(s)
+        ref = render_reference(s)
+        assert ref.hit.sum() > 20
+        c = compare(f, ref, scene_size(s))
+        assert c.misses <= 0.02 * ref.hit.sum(), (res, c)
+    # The vertex-seeded front: at fine cells the bound over a vertex's own brick stays below T,
+    # so it never spreads and the whole lens is lost (why the octree front is the default).
+    s = make(doc, grid={"resolution": 640, "front": "vertex"})
+    assert pocl.render(s).channels["A"].sum() == 0
+
+
+def test_translation_far_from_origin_keeps_relative_accuracy(pocl):
+    base = falloff_doc("soft", True)
+    errs = []
+    for off in (0.0, 1e5, 1e7):
+        doc = {
+            **base,
+            "mesh": {**base["mesh"],
+                     "vertices": [[x + off, y - off / 3, z + off / 2]
+                                  for x, y, z in base["mesh"]["vertices"]]},
+            "camera": {**base["camera"],
+                       "position": [0.3 + off, 0.4 - off / 3, 4 + off / 2],
+                       "look_at": [off, 0.1 - off / 3, off / 2]},
+        }
+        s = make(doc)
+        f = pocl.render(s)
+        ref = render_reference(s)
+        errs.append(compare(f, ref, scene_size(s)))
+    base_err = errs[0]
+    for c in errs[1:]:
+        assert c.coverage_disagree <= max(2 * base_err.coverage_disagree, 0.005), c
+        assert c.depth_p99 <= max(2 * base_err.depth_p99, 2e-5), (c, base_err)
+
+
+def test_no_surface_gives_an_empty_frame(pocl):
+    doc = one_sphere()
+    doc["field"]["threshold"] = 1.5  # soft k <= 1: F < T everywhere
+    f = pocl.render(make(doc))
+    assert f.channels["A"].max() == 0
+    assert f.stats["corners_evaluated"] == 0
+
+
+def test_singular_field_has_no_nan_or_inf(pocl):
+    doc = {
+        "mesh": {"vertices": [[0, 0, 0], [0, 0, 0], [0.3, 0, 0]], "radius": 0.1,
+                 "strength": [1.0, 1.0, 1e-3]},
+        "field": {"falloff": "inverse_square", "threshold": 1.0},
+        "camera": {"position": [0.05, 0.02, 1.0], "look_at": [0, 0, 0], "fov_y_deg": 40,
+                   "width": 48, "height": 36},
+        "render": {"channels": ["N", "P", "T", "cost"]},
+    }
+    for method in ("grid", "march"):
+        f = pocl.render(make(doc, method=method))
+        assert f.channels["A"].sum() > 10
+        for name, arr in f.channels.items():
+            assert np.all(np.isfinite(arr)), name
+
+
+def test_cancel_stops_the_render(pocl):
+    with pytest.raises(RenderCancelled):
+        pocl.render(make(small(MINIMAL)), cancel=lambda: True)
+
+
+@pytest.mark.parametrize("front", ["octree", "vertex"])
+def test_front_keeps_every_brick_the_dense_grid_finds_alive(pocl, front):
+    """Dense float64 corners on the same lattice: every brick with a sign change (by a margin
+    beyond float32 rounding) must be in the front's table."""
+    from isomarch.server.render import prep as P
+    from isomarch.server.render.reference import field_value
+
+    rng = np.random.default_rng(11)
+    doc = {
+        "mesh": {"vertices": rng.uniform(-1, 1, (30, 3)).tolist(),
+                 "radius": rng.uniform(0.15, 0.4, 30).tolist(),
+                 "strength": rng.uniform(0.3, 1.0, 30).tolist()},
+        "field": {"falloff": "wyvill", "threshold": 0.4,
+                  "noise": {"amplitude": 0.3, "frequency": 3.0}},
+        "camera": MINIMAL["camera"],
+        "render": {"grid": {"resolution": 48, "front": front}},
+    }
+    scene = Scene.model_validate(doc)
+    prep, grid = pocl.prepare_grid(scene)
+    lat = grid.lattice
+    c = lat.cells
+    idx = np.stack(np.meshgrid(*(np.arange(n + 1) for n in c), indexing="ij"), -1).reshape(-1, 3)
+    g = field_value(idx * lat.cell + prep.origin, scene).reshape(c[0] + 1, c[1] + 1, c[2] + 1)
+    g -= scene.field.threshold
+    b = lat.brick
+    missing = 0
+    for bx in range(lat.bricks[0]):
+        for by in range(lat.bricks[1]):
+            for bz in range(lat.bricks[2]):
+                blk = g[bx * b: bx * b + b + 1, by * b: by * b + b + 1, bz * b: bz * b + b + 1]
+                if blk.max() > 1e-5 and blk.min() < -1e-5 and grid.table[bz, by, bx] < 0:
+                    missing += 1
+    assert missing == 0
+    # and it evaluated fewer corners than the dense grid
+    assert grid.kept.shape[0] < np.prod(lat.bricks)
