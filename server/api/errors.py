@@ -100,7 +100,11 @@ def validation_api_error(exc: ValidationError, prefix: str | None = None) -> Api
                 limit=_json_safe_limit(limit),
             )
         )
-    first = errors[0] if errors else FieldError(field=None, message="invalid", type="invalid")
+    # The headline error: one with a bound if any (of a union's branches, the one that says
+    # what to change), else the first.
+    first = next((e for e in errors if e.limit is not None), None) or (
+        errors[0] if errors else FieldError(field=None, message="invalid", type="invalid")
+    )
     where = f"{first.field}: " if first.field else ""
     more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     return ApiError(

@@ -47,13 +47,31 @@ STAT_HEADERS = {
     "kernel_spec": "X-Isomarch-Kernel-Spec",
 }
 
+#: FIELD.md's minimal document, at a size that renders in milliseconds.
+EXAMPLE_SCENE: dict[str, Any] = {
+    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
+    "field": {
+        "falloff": "soft",
+        "threshold": 0.3,
+        "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2},
+    },
+    "camera": {
+        "position": [0, 0, 4], "look_at": [0, 0, 0], "fov_y_deg": 40, "width": 32, "height": 24,
+    },
+    "render": {"grid": {"resolution": 24}, "channels": ["N"]},
+}
+
 SCENE_REQUEST_BODY: dict[str, Any] = {
     "required": True,
     "description": "The scene document (application/json), or a multipart body with the scene "
     "document in part 'scene' and an OBJ or PLY file in part 'mesh' whose vertices replace "
     "mesh.vertices (faces are ignored).",
     "content": {
-        "application/json": {"schema": {"$ref": "#/components/schemas/Scene"}},
+        "application/json": {
+            "schema": {"$ref": "#/components/schemas/Scene"},
+            "examples": {"minimal": {"summary": "FIELD.md's minimal document, small",
+                                     "value": EXAMPLE_SCENE}},
+        },
         "multipart/form-data": {
             "schema": {
                 "type": "object",

@@ -1,0 +1,100 @@
+"""Scenes and settings shared by the API and contract tests."""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+from isomarch.server.settings import Settings
+
+#: Limits small enough that any accepted scene renders in milliseconds on PoCL.
+TEST_LIMITS: dict[str, Any] = {
+    "max_pixels": 64 * 48,
+    "max_vertices": 64,
+    "max_grid_cells": 40**3,
+    "max_march_steps": 256,
+    "max_mesh_file_bytes": 8192,
+    "max_body_bytes": 32768,
+    "max_scene_bytes": 16384,
+}
+
+#: FIELD.md's minimal document at 32x24 and a coarse grid.
+SCENE: dict[str, Any] = {
+    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
+    "field": {
+        "falloff": "soft",
+        "threshold": 0.3,
+        "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2},
+    },
+    "camera": {
+        "position": [0, 0, 4],
+        "look_at": [0, 0, 0],
+        "fov_y_deg": 40,
+        "width": 32,
+        "height": 24,
+    },
+    "render": {"grid": {"resolution": 24}},
+}
+
+
+def scene(**changes: Any) -> dict[str, Any]:
+    """A copy of SCENE with dotted-path changes: scene(**{"camera.width": 16})."""
+    doc = copy.deepcopy(SCENE)
+    for path, value in changes.items():
+        *head, last = path.split(".")
+        node = doc
+        for key in head:
+            node = node.setdefault(key, {})
+        if value is _DELETE:
+            node.pop(last, None)
+        else:
+            node[last] = value
+    return doc
+
+
+_DELETE = object()
+DELETE = _DELETE
+
+
+def api_settings(**overrides: Any) -> Settings:
+    """Settings with TEST_LIMITS, no warm-up render, and ``overrides``."""
+    values: dict[str, Any] = {"warmup": False, "render_timeout_s": 30.0, **TEST_LIMITS}
+    values.update(overrides)
+    return Settings(**values)
+
+
+# -- mesh files
+def obj_bytes(vertices: np.ndarray, faces: bool = True) -> bytes:
+    """An OBJ file with 'v' lines (and, when asked, normals, uvs and faces to be ignored)."""
+    lines = ["# isomarch test mesh", "mtllib /etc/passwd", "o blob"]
+    lines += [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(vertices, dtype=np.float64).tolist()]
+    if faces:
+        lines += ["vn 0 0 1", "vt 0.5 0.5", "f 1 2 1", "f 1//1 2//1 1//1"]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def ply_bytes(vertices: np.ndarray, fmt: str = "ascii", faces_first: bool = False) -> bytes:
+    """A PLY file: vertices with x, y, z (float) and an extra property; optional face element."""
+    v = np.asarray(vertices, dtype=np.float64)
+    n = v.shape[0]
+    face_el = ["element face 2", "property list uchar int vertex_indices"]
+    vert_el = [f"element vertex {n}", "property float x", "property float y",
+               "property double z", "property uchar red"]
+    els = face_el + vert_el if faces_first else vert_el + face_el
+    header = "\n".join(["ply", f"format {fmt} 1.0", "comment test", *els, "end_header"]) + "\n"
+    faces = [[0, 0, 0], [0, 0, 0]]
+    if fmt == "ascii":
+        vtx = "".join(f"{x!r} {y!r} {z!r} 7\n" for x, y, z in v.tolist())
+        fc = "".join("3 " + " ".join(map(str, f)) + "\n" for f in faces)
+        body = (fc + vtx) if faces_first else (vtx + fc)
+        return header.encode() + body.encode()
+    order = "<" if fmt == "binary_little_endian" else ">"
+    rec = np.zeros(n, dtype=[("x", order + "f4"), ("y", order + "f4"), ("z", order + "f8"),
+                             ("red", "u1")])
+    rec["x"], rec["y"], rec["z"], rec["red"] = v[:, 0], v[:, 1], v[:, 2], 7
+    fc = b"".join(
+        np.uint8(3).tobytes() + np.asarray(f, dtype=order + "i4").tobytes() for f in faces
+    )
+    body = (fc + rec.tobytes()) if faces_first else (rec.tobytes() + fc)
+    return header.encode() + body

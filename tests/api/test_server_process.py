@@ -1,0 +1,120 @@
+"""The real thing: `isomarch-server serve` on a free loopback port, spoken to over a socket."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from isomarch.server.render.exr import decode_exr
+
+from .helpers import SCENE, scene
+
+SERVER = Path(sys.executable).with_name("isomarch-server")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ISOMARCH_")}
+    env.update(extra)
+    return env
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    port = _free_port()
+    settings = tmp_path_factory.mktemp("settings") / "isomarch.toml"
+    settings.write_text("max_pixels = 4096\nqueue_size = 2\n")
+    proc = subprocess.Popen(
+        [str(SERVER), "serve", "--host", "127.0.0.1", "--port", str(port),
+         "--settings", str(settings), "--log-level", "warning"],
+        env=_env(ISOMARCH_MAX_VERTICES="100"),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+            try:
+                if httpx.get(f"{base}/v1/health", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "the server did not come up"
+            time.sleep(0.2)
+        yield base
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            code = proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
+        assert code == 0, f"server exited {code}"
+
+
+def test_served_over_a_socket(server: str) -> None:
+    with httpx.Client(base_url=server, timeout=60) as c:
+        health = c.get("/v1/health").json()
+        # the settings file and the environment both reached the process
+        assert health["limits"]["max_pixels"] == 4096
+        assert health["limits"]["max_vertices"] == 100
+        assert health["queue"]["capacity"] == 3
+
+        r = c.post("/v1/render", json=SCENE)
+        assert r.status_code == 200, r.text
+        assert r.headers["content-type"] == "image/x-exr"
+        assert int(r.headers["content-length"]) == len(r.content)
+        _, channels = decode_exr(r.content)
+        assert channels["A"].shape == (24, 32) and channels["A"].max() == 1.0
+
+        files = {"scene": (None, json.dumps(SCENE), "application/json"),
+                 "mesh": ("m.obj", b"v -0.4 0 0\nv 0.4 0 0\n", "model/obj")}
+        r2 = c.post("/v1/render", files=files)
+        assert r2.status_code == 200 and r2.headers["etag"] == r.headers["etag"]
+
+        bad = c.post("/v1/render", json=scene(**{"camera.width": 100}))
+        assert bad.status_code == 422 and bad.json()["setting"] == "max_pixels"
+
+        assert "isomarch_renders_total" in c.get("/metrics").text
+        assert c.get("/openapi.json").json()["paths"]["/v1/render"]["post"]["operationId"] == (
+            "renderFrame"
+        )
+
+
+def test_bad_settings_stop_the_start_with_a_message() -> None:
+    proc = subprocess.run(
+        [str(SERVER), "serve", "--port", str(_free_port())],
+        env=_env(ISOMARCH_MAX_PIXELS="-5"), capture_output=True, text=True, timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "ISOMARCH_MAX_PIXELS" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_missing_device_stops_the_start() -> None:
+    proc = subprocess.run(
+        [str(SERVER), "serve", "--port", str(_free_port())],
+        env=_env(ISOMARCH_DEVICES="no-such-device-anywhere"), capture_output=True, text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 1
+    assert "no-such-device-anywhere" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_serve_is_a_named_subcommand() -> None:
+    proc = subprocess.run([str(SERVER), "--help"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "serve" in proc.stdout

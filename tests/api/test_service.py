@@ -1,0 +1,51 @@
+"""GET /v1/health, GET /v1/devices and GET /metrics."""
+
+from __future__ import annotations
+
+from fastapi.testclient import TestClient
+
+from .helpers import SCENE, TEST_LIMITS, scene
+
+
+def test_health(client: TestClient) -> None:
+    r = client.get("/v1/health")
+    assert r.status_code == 200
+    body = r.json()
+    assert body["status"] == "ok"
+    assert body["queue"] == {"devices": 1, "running": 0, "waiting": 0, "capacity": 9}
+    assert body["limits"] == TEST_LIMITS
+
+
+def test_devices_lists_pocl_as_selected(client: TestClient) -> None:
+    r = client.get("/v1/devices")
+    assert r.status_code == 200
+    devices = r.json()["devices"]
+    pocl = [d for d in devices if d["platform"] == "Portable Computing Language"]
+    assert pocl and pocl[0]["selected"] is True
+    assert "CPU" in pocl[0]["type"]
+
+
+def test_metrics_count_requests_renders_and_errors(make_app) -> None:
+    with TestClient(make_app()) as c:
+        assert c.post("/v1/render", json=SCENE).status_code == 200
+        assert c.post("/v1/render", json=scene(**{"camera.width": 999})).status_code == 422
+        text = c.get("/metrics").text
+        assert c.get("/metrics").headers["content-type"].startswith("text/plain")
+    assert 'isomarch_renders_total{outcome="ok"} 1.0' in text
+    assert ('isomarch_http_requests_total{method="POST",route="/v1/render",status="200"} 1.0'
+            in text)
+    assert 'isomarch_errors_total{code="limit_exceeded"} 1.0' in text
+    assert 'isomarch_render_seconds_count{stage="render"} 1.0' in text
+    assert 'isomarch_render_seconds_count{stage="queue"} 1.0' in text
+    assert "isomarch_render_queue_depth 0.0" in text
+    assert "isomarch_render_capacity 9.0" in text
+    assert "isomarch_corners_evaluated_total" in text
+
+
+def test_unmatched_paths_share_one_label(make_app) -> None:
+    with TestClient(make_app()) as c:
+        for i in range(3):
+            c.get(f"/random/{i}")
+        text = c.get("/metrics").text
+    assert 'route="unmatched",status="404"} 3.0' in text
+    assert "/random/" not in text
