@@ -13,7 +13,7 @@ TEST_LIMITS: dict[str, Any] = {
     "max_pixels": 64 * 48,
     "max_vertices": 64,
     "max_grid_cells": 40**3,
-    "max_march_steps": 256,
+    "max_march_steps": 1024,
     "max_mesh_file_bytes": 8192,
     "max_body_bytes": 32768,
     "max_scene_bytes": 16384,

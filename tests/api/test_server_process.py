@@ -45,26 +45,33 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )
     base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
     try:
-        deadline = time.monotonic() + 60
         while True:
-            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+            if proc.poll() is not None:
+                out = proc.stdout.read().decode() if proc.stdout else ""
+                pytest.fail(f"the server exited {proc.returncode} at start-up:\n{out}")
             try:
                 if httpx.get(f"{base}/v1/health", timeout=1).status_code == 200:
                     break
             except httpx.TransportError:
                 pass
-            assert time.monotonic() < deadline, "the server did not come up"
+            if time.monotonic() > deadline:
+                pytest.fail("the server did not come up within 60 s")
             time.sleep(0.2)
-        yield base
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            code = proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            raise
-        assert code == 0, f"server exited {code}"
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        raise
+    yield base
+    proc.send_signal(signal.SIGINT)  # what Ctrl-C after `make run` sends
+    try:
+        code = proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        pytest.fail("the server did not stop on SIGINT")
+    assert code == 0, f"the server exited {code} on SIGINT"
 
 
 def test_served_over_a_socket(server: str) -> None:
@@ -87,7 +94,7 @@ def test_served_over_a_socket(server: str) -> None:
         r2 = c.post("/v1/render", files=files)
         assert r2.status_code == 200 and r2.headers["etag"] == r.headers["etag"]
 
-        bad = c.post("/v1/render", json=scene(**{"camera.width": 100}))
+        bad = c.post("/v1/render", json=scene(**{"camera.width": 200}))
         assert bad.status_code == 422 and bad.json()["setting"] == "max_pixels"
 
         assert "isomarch_renders_total" in c.get("/metrics").text
