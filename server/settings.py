@@ -133,10 +133,11 @@ class Settings(BaseSettings):
         default=64 * 1024 * 1024, description="size of an uploaded OBJ/PLY part"
     )
     max_body_bytes: PositiveInt = Field(
-        default=80 * 1024 * 1024, description="size of a request body (JSON or multipart)"
+        default=80 * 1024 * 1024, description="size of a request body (multipart, all parts)"
     )
     max_scene_bytes: PositiveInt = Field(
-        default=16 * 1024 * 1024, description="size of the scene JSON part of a multipart body"
+        default=16 * 1024 * 1024,
+        description="size of the scene document: a JSON body, or the scene part of a multipart",
     )
 
     @field_validator("devices", mode="before")

@@ -142,11 +142,6 @@ class RenderPool:
         backlog = (self.running + self.waiting) / len(self.renderers)
         return max(1, min(120, math.ceil(self._mean_run_s * max(backlog, 1.0))))
 
-    async def call(self, fn: Callable[[RendererLike], T]) -> T:
-        """Run ``fn(renderer)`` on a free renderer's thread, without a budget (estimates)."""
-        result, _ = await self._run(lambda r, _cancel: fn(r), budget_s=None, grace_s=0.0)
-        return result
-
     async def render(
         self, fn: Callable[[RendererLike, Deadline], T], *, budget_s: float, grace_s: float
     ) -> tuple[T, Job]:

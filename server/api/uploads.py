@@ -2,9 +2,10 @@
 
 Two shapes are accepted:
 
-- ``application/json``: the scene document.
+- ``application/json``: the scene document (at most ``max_scene_bytes``).
 - ``multipart/form-data``: a ``scene`` part (the scene document, JSON) and an optional ``mesh``
-  part (an OBJ or PLY file whose vertices replace ``mesh.vertices``).
+  part (an OBJ or PLY file whose vertices replace ``mesh.vertices``); the body at most
+  ``max_body_bytes``, the scene part ``max_scene_bytes``, the mesh part ``max_mesh_file_bytes``.
 
 Multipart bodies are parsed in memory with python-multipart's streaming parser: no part is
 spooled to disk and a client's file name is never used for anything.
@@ -69,7 +70,11 @@ async def read_scene_upload(request: Request, limits: BodyLimits) -> SceneUpload
     if declared is not None and declared > limits.max_body_bytes:
         raise _too_large("the request body", "body", limits.max_body_bytes, "max_body_bytes")
     if media_type == b"application/json" or media_type.endswith(b"+json"):
-        return SceneUpload(scene_json=await _read_body(request, limits.max_body_bytes))
+        # a JSON body is the scene document alone: the scene limit is the binding one
+        if declared is not None and declared > limits.max_scene_bytes:
+            raise _too_large("the scene document", "body", limits.max_scene_bytes,
+                             "max_scene_bytes")
+        return SceneUpload(scene_json=await _read_body(request, limits.max_scene_bytes))
     if media_type == b"multipart/form-data":
         boundary = params.get(b"boundary")
         if not boundary:
@@ -90,7 +95,7 @@ async def _read_body(request: Request, limit: int) -> bytes:
     async for chunk in request.stream():
         buf += chunk
         if len(buf) > limit:
-            raise _too_large("the request body", "body", limit, "max_body_bytes")
+            raise _too_large("the scene document", "body", limit, "max_scene_bytes")
     return bytes(buf)
 
 

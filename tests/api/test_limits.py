@@ -109,12 +109,19 @@ def test_march_steps_over_the_limit(client: TestClient) -> None:
     assert body["limit"] == TEST_LIMITS["max_march_steps"]
 
 
-def test_body_over_the_limit_by_content_length(client: TestClient) -> None:
-    big = json.dumps(scene()) + " " * TEST_LIMITS["max_body_bytes"]
+def test_json_body_over_the_scene_limit(client: TestClient) -> None:
+    big = json.dumps(scene()) + " " * TEST_LIMITS["max_scene_bytes"]
     body = _error(
         client.post("/v1/render", content=big, headers={"content-type": "application/json"}),
         413, "payload_too_large", "body",
     )
+    assert body["limit"] == TEST_LIMITS["max_scene_bytes"]
+    assert body["setting"] == "max_scene_bytes"
+
+
+def test_any_body_over_the_body_limit_by_content_length(client: TestClient) -> None:
+    files = _parts(SCENE, b"# x\n" * (TEST_LIMITS["max_body_bytes"] // 4))
+    body = _error(client.post("/v1/render", files=files), 413, "payload_too_large", "body")
     assert body["limit"] == TEST_LIMITS["max_body_bytes"]
     assert body["setting"] == "max_body_bytes"
 
