@@ -37,7 +37,7 @@ from .scene import Camera, Channel, Falloff, Scene
 
 FLT_MAX = float(np.finfo(np.float32).max)
 #: cells along the longest axis of the coarse lattice that tightens infinite-support bounds
-TIGHTEN_RESOLUTION = 48
+TIGHTEN_RESOLUTION = 24
 #: pixels per render launch; the cancel hook is polled between launches
 BAND_PIXELS = 1 << 16
 
@@ -176,8 +176,13 @@ class Renderer:
 
     # ---------------------------------------------------------------- stage 1: field bounds
     def _classify(
-        self, built: BuiltProgram, fargs: list, bricks: np.ndarray, brick_size: float,
-        bin_bricks: int, noise_range: tuple[float, float],
+        self,
+        built: BuiltProgram,
+        fargs: list,
+        bricks: np.ndarray,
+        brick_size: float,
+        bin_bricks: int,
+        noise_range: tuple[float, float],
     ) -> np.ndarray:
         n = bricks.shape[0]
         b4 = np.zeros((n, 4), dtype=np.int32)
@@ -185,14 +190,24 @@ class Renderer:
         out = np.empty(n, dtype=np.uint8)
         out_dev = self._out(n)
         built.kernels["im_classify_bricks"](
-            self.queue, (n,), None, *fargs, self._buf(b4), np.int32(n), np.float32(brick_size),
-            np.int32(bin_bricks), np.float32(noise_range[0]), np.float32(noise_range[1]), out_dev,
+            self.queue,
+            (n,),
+            None,
+            *fargs,
+            self._buf(b4),
+            np.int32(n),
+            np.float32(brick_size),
+            np.int32(bin_bricks),
+            np.float32(noise_range[0]),
+            np.float32(noise_range[1]),
+            out_dev,
         )
         cl.enqueue_copy(self.queue, out, out_dev)
         return out
 
-    def _tighten(self, scene: Scene, spec: KernelSpec, built: BuiltProgram,
-                 prep: P.FieldPrep) -> P.FieldPrep:
+    def _tighten(
+        self, scene: Scene, spec: KernelSpec, built: BuiltProgram, prep: P.FieldPrep
+    ) -> P.FieldPrep:
         """Shrinks the analytic bound of an infinite-support field to the coarse boxes whose
         conservative bound on F reaches T."""
         lat = P.make_lattice(prep.box_hi, TIGHTEN_RESOLUTION, 1)
@@ -201,8 +216,7 @@ class Renderer:
         nb = lat.bricks
         zz, yy, xx = np.meshgrid(*(np.arange(n) for n in nb[::-1]), indexing="ij")
         boxes = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
-        cls = self._classify(built, fargs, boxes, lat.brick_size, bins.bin_bricks,
-                             prep.noise_range)
+        cls = self._classify(built, fargs, boxes, lat.brick_size, bins.bin_bricks, prep.noise_range)
         hot = boxes[cls >= 1]
         if hot.shape[0] == 0:
             return replace(prep, empty=True)
@@ -225,16 +239,32 @@ class Renderer:
         return prep, spec, built
 
     # ---------------------------------------------------------------- stages 2-3: the grid
-    def _front(self, scene: Scene, spec: KernelSpec, built: BuiltProgram, fargs: list,
-               prep: P.FieldPrep, lat: P.Lattice, bins: P.Bins,
-               cancel: Callable[[], bool] | None) -> GridState:
+    def _front(
+        self,
+        scene: Scene,
+        spec: KernelSpec,
+        built: BuiltProgram,
+        fargs: list,
+        prep: P.FieldPrep,
+        lat: P.Lattice,
+        bins: P.Bins,
+        cancel: Callable[[], bool] | None,
+    ) -> GridState:
         if scene.render.grid.front == "vertex":
             return self._front_vertex(built, fargs, prep, lat, bins, cancel)
         return self._front_octree(scene, spec, built, fargs, prep, lat, bins, cancel)
 
-    def _front_octree(self, scene: Scene, spec: KernelSpec, built: BuiltProgram, fargs: list,
-                      prep: P.FieldPrep, lat: P.Lattice, bins: P.Bins,
-                      cancel: Callable[[], bool] | None) -> GridState:
+    def _front_octree(
+        self,
+        scene: Scene,
+        spec: KernelSpec,
+        built: BuiltProgram,
+        fargs: list,
+        prep: P.FieldPrep,
+        lat: P.Lattice,
+        bins: P.Bins,
+        cancel: Callable[[], bool] | None,
+    ) -> GridState:
         """The front run coarse to fine: from one box holding the whole grid, each box that
         the surface may cross is split into 8 and its children tested, down to bricks. Boxes
         with F < T everywhere (empty space) and F > T everywhere (deep inside) are dropped
@@ -255,8 +285,9 @@ class Renderer:
                 per_bin = 1
             else:
                 lvl_args, per_bin = fargs, bins.bin_bricks // span
-            cls = self._classify(built, lvl_args, frontier, lat.brick_size * span, per_bin,
-                                 prep.noise_range)
+            cls = self._classify(
+                built, lvl_args, frontier, lat.brick_size * span, per_bin, prep.noise_range
+            )
             visited += frontier.shape[0]
             levels += 1
             crossing = frontier[cls == 2]
@@ -269,9 +300,15 @@ class Renderer:
                 break
         return self._corners(built, fargs, lat, bins, kept, visited, levels)
 
-    def _front_vertex(self, built: BuiltProgram, fargs: list, prep: P.FieldPrep,
-                      lat: P.Lattice, bins: P.Bins,
-                      cancel: Callable[[], bool] | None) -> GridState:
+    def _front_vertex(
+        self,
+        built: BuiltProgram,
+        fargs: list,
+        prep: P.FieldPrep,
+        lat: P.Lattice,
+        bins: P.Bins,
+        cancel: Callable[[], bool] | None,
+    ) -> GridState:
         """The 2005 note's front: breadth-first from the bricks holding vertices, through
         bricks whose bound on F reaches T."""
         nb = np.asarray(lat.bricks, dtype=np.int64)
@@ -290,8 +327,9 @@ class Renderer:
             visited[lin(frontier)] = True
             n_visited += frontier.shape[0]
             waves += 1
-            cls = self._classify(built, fargs, frontier, lat.brick_size, bins.bin_bricks,
-                                 prep.noise_range)
+            cls = self._classify(
+                built, fargs, frontier, lat.brick_size, bins.bin_bricks, prep.noise_range
+            )
             kept.append(frontier[cls == 2])
             opened = frontier[cls >= 1]
             nxt = (opened[:, None, :] + P.NEIGHBOURS[None, :, :]).reshape(-1, 3)
@@ -304,8 +342,16 @@ class Renderer:
         kept_arr = np.concatenate(kept) if kept else np.zeros((0, 3), dtype=np.int64)
         return self._corners(built, fargs, lat, bins, kept_arr, n_visited, waves)
 
-    def _corners(self, built: BuiltProgram, fargs: list, lat: P.Lattice, bins: P.Bins,
-                 kept: np.ndarray, n_visited: int, waves: int) -> GridState:
+    def _corners(
+        self,
+        built: BuiltProgram,
+        fargs: list,
+        lat: P.Lattice,
+        bins: P.Bins,
+        kept: np.ndarray,
+        n_visited: int,
+        waves: int,
+    ) -> GridState:
         nb = lat.bricks
         table = np.full(nb[2] * nb[1] * nb[0], -1, dtype=np.int32)
         k = kept.shape[0]
@@ -317,29 +363,44 @@ class Renderer:
             b4[:, :3] = kept
             corners_dev = self._out(4 * k * ncorn)
             built.kernels["im_eval_corners"](
-                self.queue, (k * ncorn,), None, *fargs, self._buf(b4), np.int32(k),
-                np.float32(lat.cell), corners_dev,
+                self.queue,
+                (k * ncorn,),
+                None,
+                *fargs,
+                self._buf(b4),
+                np.int32(k),
+                np.float32(lat.cell),
+                corners_dev,
             )
             alive_dev = self._out(k)
-            built.kernels["im_alive_bricks"](self.queue, (k,), None, corners_dev, np.int32(k),
-                                             alive_dev)
+            built.kernels["im_alive_bricks"](
+                self.queue, (k,), None, corners_dev, np.int32(k), alive_dev
+            )
             alive8 = np.empty(k, dtype=np.uint8)
             cl.enqueue_copy(self.queue, alive8, alive_dev)
             alive = alive8.astype(bool)
             ids = (kept[:, 2] * nb[1] + kept[:, 1]) * nb[0] + kept[:, 0]
             table[ids[alive]] = np.nonzero(alive)[0].astype(np.int32)
         return GridState(
-            lattice=lat, bins=bins, table=table.reshape(nb[2], nb[1], nb[0]), kept=kept,
-            alive=alive, visited=n_visited, waves=waves, corners_dev=corners_dev,
+            lattice=lat,
+            bins=bins,
+            table=table.reshape(nb[2], nb[1], nb[0]),
+            kept=kept,
+            alive=alive,
+            visited=n_visited,
+            waves=waves,
+            corners_dev=corners_dev,
         )
 
     # ---------------------------------------------------------------- public API
-    def prepare_grid(self, scene: Scene, cancel: Callable[[], bool] | None = None
-                     ) -> tuple[P.FieldPrep, GridState | None]:
+    def prepare_grid(
+        self, scene: Scene, cancel: Callable[[], bool] | None = None
+    ) -> tuple[P.FieldPrep, GridState | None]:
         """Stages 1-3 only (tests and benchmarks inspect the front with it)."""
         with self._lock:
-            scene = scene.model_copy(update={"render": scene.render.model_copy(
-                update={"method": "grid"})})
+            scene = scene.model_copy(
+                update={"render": scene.render.model_copy(update={"method": "grid"})}
+            )
             prep, spec, built = self.field_prep(scene)
             if prep.empty:
                 return prep, None
@@ -355,11 +416,15 @@ class Renderer:
         cell count and an upper bound on device memory."""
         spec = KernelSpec.for_scene(scene)
         prep = P.prepare_field(scene)
-        out: dict[str, Any] = {"kernel_spec": spec.as_dict(), "empty": prep.empty,
-                               "vertices": int(prep.pos.shape[0])}
+        out: dict[str, Any] = {
+            "kernel_spec": spec.as_dict(),
+            "empty": prep.empty,
+            "vertices": int(prep.pos.shape[0]),
+        }
         if prep.empty:
-            out.update(grid_shape=[0, 0, 0], cells_dense=0, corners_dense=0,
-                       memory_bytes_estimate=0)
+            out.update(
+                grid_shape=[0, 0, 0], cells_dense=0, corners_dense=0, memory_bytes_estimate=0
+            )
             return out
         lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
         cells = lat.cells
@@ -369,8 +434,7 @@ class Renderer:
         if scene.render.method == "grid":
             mem += nbricks * (BRICK + 1) ** 3 * 4  # worst case: every brick kept
         w, h = scene.camera.width, scene.camera.height
-        mem += w * h * 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance
-                            + spec.cost)
+        mem += w * h * 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance + spec.cost)
         out.update(
             grid_shape=list(cells),
             cells_dense=int(np.prod(cells)),
@@ -401,8 +465,13 @@ class Renderer:
         cam = scene.camera
         w, h = cam.width, cam.height
         if prep.empty:
-            stats.update(field_s=time.perf_counter() - t, prep_s=0.0, render_s=0.0,
-                         corners_evaluated=0, corners_dense=0)
+            stats.update(
+                field_s=time.perf_counter() - t,
+                prep_s=0.0,
+                render_s=0.0,
+                corners_evaluated=0,
+                corners_dense=0,
+            )
             stats["total_s"] = time.perf_counter() - t_start
             return Frame(cam, _blank_channels(scene), stats)
 
@@ -446,9 +515,17 @@ class Renderer:
         return Frame(cam, channels, stats)
 
     # ---------------------------------------------------------------- stage 4: per pixel
-    def _trace(self, scene: Scene, spec: KernelSpec, built: BuiltProgram, fargs: list,
-               prep: P.FieldPrep, lat: P.Lattice, grid: GridState | None,
-               cancel: Callable[[], bool] | None) -> dict[str, np.ndarray]:
+    def _trace(
+        self,
+        scene: Scene,
+        spec: KernelSpec,
+        built: BuiltProgram,
+        fargs: list,
+        prep: P.FieldPrep,
+        lat: P.Lattice,
+        grid: GridState | None,
+        cancel: Callable[[], bool] | None,
+    ) -> dict[str, np.ndarray]:
         cam = scene.camera
         w, h = cam.width, cam.height
         npix = w * h
@@ -457,9 +534,13 @@ class Renderer:
         light = -0.6 * f + 0.6 * u - 0.45 * r
         light /= np.linalg.norm(light)
         cam_args = [
-            np.int32(w), np.int32(h), None,  # row0 per band
+            np.int32(w),
+            np.int32(h),
+            None,  # row0 per band
             _f4(np.asarray(cam.position, dtype=np.float64) - prep.origin),
-            _f4(f), _f4(r), _f4(u),
+            _f4(f),
+            _f4(r),
+            _f4(u),
             clt.make_float2(tan_half * w / h, tan_half),
             np.float32(cam.near),
             np.float32(cam.far if cam.far is not None else FLT_MAX),
@@ -480,15 +561,22 @@ class Renderer:
             kern = built.kernels["im_render_grid"]
             corners = grid.corners_dev if grid.corners_dev is not None else self._out(4)
             method_args = [
-                np.float32(lat.cell), _i4(lat.bricks), self._buf(grid.table.ravel()), corners,
-                np.int32(rs.grid.substeps), np.int32(rs.bisect_iters), np.int32(rs.refine_iters),
+                np.float32(lat.cell),
+                _i4(lat.bricks),
+                self._buf(grid.table.ravel()),
+                corners,
+                np.int32(rs.grid.substeps),
+                np.int32(rs.bisect_iters),
+                np.int32(rs.refine_iters),
                 np.float32(rs.z_background),
             ]
         else:
             kern = built.kernels["im_render_march"]
             step = float(np.max(prep.box_hi)) / rs.march.steps
             method_args = [
-                _f4(lat.extent), np.float32(step), np.int32(rs.bisect_iters),
+                _f4(lat.extent),
+                np.float32(step),
+                np.int32(rs.bisect_iters),
                 np.float32(rs.z_background),
             ]
         rows = max(1, BAND_PIXELS // w)
@@ -497,8 +585,7 @@ class Renderer:
                 raise RenderCancelled("cancelled during rendering")
             nrows = min(rows, h - row0)
             cam_args[2] = np.int32(row0)
-            kern(self.queue, (w, nrows), None, *fargs, *cam_args, *method_args,
-                 *outs.values())
+            kern(self.queue, (w, nrows), None, *fargs, *cam_args, *method_args, *outs.values())
         host = {}
         for name, buf in outs.items():
             comps = 4 if name in ("rgba", "n", "p") else 1
@@ -508,8 +595,11 @@ class Renderer:
         self.queue.finish()
         rgba = host["rgba"]
         ch: dict[str, np.ndarray] = {
-            "R": rgba[..., 0].copy(), "G": rgba[..., 1].copy(), "B": rgba[..., 2].copy(),
-            "A": rgba[..., 3].copy(), "Z": host["z"],
+            "R": rgba[..., 0].copy(),
+            "G": rgba[..., 1].copy(),
+            "B": rgba[..., 2].copy(),
+            "A": rgba[..., 3].copy(),
+            "Z": host["z"],
         }
         if "n" in host:
             for k, axis in enumerate("XYZ"):
@@ -530,8 +620,13 @@ def _blank_channels(scene: Scene) -> dict[str, np.ndarray]:
     """The frame of a scene whose field never reaches T: every pixel a miss."""
     h, w = scene.camera.height, scene.camera.width
     z = np.zeros((h, w), dtype=np.float32)
-    ch = {"R": z, "G": z.copy(), "B": z.copy(), "A": z.copy(),
-          "Z": np.full((h, w), scene.render.z_background, dtype=np.float32)}
+    ch = {
+        "R": z,
+        "G": z.copy(),
+        "B": z.copy(),
+        "A": z.copy(),
+        "Z": np.full((h, w), scene.render.z_background, dtype=np.float32),
+    }
     chans = set(scene.render.channels)
     for group in (Channel.N, Channel.P):
         if group in chans:

@@ -193,19 +193,35 @@ def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None) -> Bins:
     that the entry budget allows."""
     n = prep.pos.shape[0]
     nb = np.asarray(lat.bricks, dtype=np.int64)
-    fixed = k is not None
-    k = k or 1
-    while True:
+
+    def layout(k: int) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, np.ndarray]:
         dims = -(-nb // k)
         size = k * lat.brick_size
         lo, hi = _bin_ranges(prep, size, dims)
         counts = np.prod(np.maximum(hi - lo + 1, 0), axis=1)
-        entries = int(counts.sum())
-        if fixed or np.all(dims == 1):
-            break
-        if entries <= MAX_BIN_ENTRIES and int(np.prod(dims)) <= MAX_BINS:
-            break
-        k *= 2
+        return dims, size, lo, hi, counts
+
+    if k is None:
+        # The list a point sums over has (entries / bins) vertices on average. Finer bins
+        # shorten it until supports span many bins; past that they only add copies (an
+        # infinite-support field puts every vertex in every bin). Take the coarsest bins whose
+        # average list is within 25% of the shortest one the entry budget allows.
+        cands = []
+        kk = 1
+        while True:
+            dims, _, _, _, counts = layout(kk)
+            entries, nbins = int(counts.sum()), int(np.prod(dims))
+            if entries <= MAX_BIN_ENTRIES and nbins <= MAX_BINS:
+                cands.append((kk, entries / nbins))
+            if np.all(dims == 1):
+                break
+            kk *= 2
+        if not cands:
+            cands = [(kk, 0.0)]
+        best = min(mean for _, mean in cands)
+        k = max(kk for kk, mean in cands if mean <= 1.25 * best + 1e-9)
+    dims, size, lo, hi, counts = layout(k)
+    entries = int(counts.sum())
     nbins = int(np.prod(dims))
     # Enumerate (bin, vertex) pairs: vertex i covers the box lo[i]..hi[i] of bins.
     vid = np.repeat(np.arange(n), counts)
@@ -251,10 +267,14 @@ def seed_bricks(prep: FieldPrep, lat: Lattice) -> np.ndarray:
 
 
 #: the 8 children of an octree box, and the 26 neighbours of a brick
-CHILDREN = np.array(
-    [(x, y, z) for z in (0, 1) for y in (0, 1) for x in (0, 1)], dtype=np.int64
-)
+CHILDREN = np.array([(x, y, z) for z in (0, 1) for y in (0, 1) for x in (0, 1)], dtype=np.int64)
 NEIGHBOURS = np.array(
-    [(x, y, z) for z in (-1, 0, 1) for y in (-1, 0, 1) for x in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
+    [
+        (x, y, z)
+        for z in (-1, 0, 1)
+        for y in (-1, 0, 1)
+        for x in (-1, 0, 1)
+        if (x, y, z) != (0, 0, 0)
+    ],
     dtype=np.int64,
 )

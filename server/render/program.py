@@ -12,9 +12,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import pyopencl as cl
-
 import isomarch.kernels
+import pyopencl as cl
 
 from .scene import Channel, Falloff, Scene
 

@@ -7,7 +7,6 @@ import pyopencl as cl
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from isomarch.server.render.program import kernel_dir
 
 SRC = r"""
@@ -68,15 +67,30 @@ def run_dda(dda, o: np.ndarray, d: np.ndarray) -> list[tuple[list[tuple[int, int
     bn = cl.Buffer(r.ctx, mf.WRITE_ONLY, count.nbytes)
     import pyopencl.cltypes as clt
 
-    kern(r.queue, (n,), None, bo, bd, np.float32(SIZE), clt.make_int4(*DIMS, 0), np.float32(0),
-         np.float32(1e30), np.int32(MAXN), bc, bt, bn)
+    kern(
+        r.queue,
+        (n,),
+        None,
+        bo,
+        bd,
+        np.float32(SIZE),
+        clt.make_int4(*DIMS, 0),
+        np.float32(0),
+        np.float32(1e30),
+        np.int32(MAXN),
+        bc,
+        bt,
+        bn,
+    )
     cl.enqueue_copy(r.queue, cells, bc)
     cl.enqueue_copy(r.queue, tin, bt)
     cl.enqueue_copy(r.queue, count, bn)
     out = []
     for k in range(n):
-        c = cells[k * MAXN: k * MAXN + count[k], :3]
-        out.append(([tuple(int(v) for v in x) for x in c], list(tin[k * MAXN: k * MAXN + count[k]])))
+        c = cells[k * MAXN : k * MAXN + count[k], :3]
+        out.append(
+            ([tuple(int(v) for v in x) for x in c], list(tin[k * MAXN : k * MAXN + count[k]]))
+        )
     return out
 
 
@@ -111,6 +125,7 @@ def brute_force(
 def check(dda, o: np.ndarray, d: np.ndarray) -> None:
     d = d / np.linalg.norm(d)
     o32, d32 = o.astype(np.float32), d.astype(np.float32)
+    d32[np.abs(d32) < 1e-30] = 0.0  # the kernel's IM_DIR_EPS: denormal components are +-0
     ((cells, tins),) = run_dda(dda, o32[None], d32[None])
     ref = brute_force(o32, d32)
     tol = 1e-4 * SIZE
@@ -118,8 +133,16 @@ def check(dda, o: np.ndarray, d: np.ndarray) -> None:
     # the face), so only cells whose interior it crosses are required.
     must = {c for c, (a, b) in brute_force(o32, d32, strict=True).items() if b - a > tol}
     # every cell crossed with positive length is visited, and nothing outside the ray's path
-    assert must <= set(cells), (must - set(cells), o, d)
-    assert set(cells) <= set(ref), (set(cells) - set(ref), o, d)
+    assert must <= set(cells), (must - set(cells), o32.tolist(), d32.tolist(), cells)
+    # a cell off the path may only be a zero-length visit at a float32 tie of two faces (the
+    # ray passing within rounding of an edge)
+    for k, c in enumerate(cells):
+        if c not in ref:
+            assert k + 1 < len(cells) and tins[k + 1] - tins[k] < tol, (
+                c,
+                o32.tolist(),
+                d32.tolist(),
+            )
     assert len(cells) == len(set(cells)), "a cell was visited twice"
     # in increasing t
     assert all(b >= a - 1e-5 for a, b in zip(tins, tins[1:])), tins
@@ -136,7 +159,9 @@ coord = st.floats(-1.0, 4.0, allow_nan=False, width=32)
 comp = st.one_of(st.floats(-1, 1, allow_nan=False, width=32), st.sampled_from([0.0, -0.0]))
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(o=st.tuples(coord, coord, coord), d=st.tuples(comp, comp, comp))
 def test_dda_matches_brute_force(dda, o, d):
     d = np.array(d, dtype=np.float64)
@@ -163,6 +188,7 @@ def test_ray_starting_on_grid_lines_and_negative_zero(dda):
 
 
 def test_miss_visits_nothing(dda):
-    ((cells, _),) = run_dda(dda, np.array([[-1, -1, -1]], np.float32),
-                            np.array([[-1, 0, 0]], np.float32))
+    ((cells, _),) = run_dda(
+        dda, np.array([[-1, -1, -1]], np.float32), np.array([[-1, 0, 0]], np.float32)
+    )
     assert cells == []

@@ -8,7 +8,6 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 import pytest
-
 from isomarch.server.render import noise as npnoise
 from isomarch.server.render import prep as P
 from isomarch.server.render.program import BRICK, KernelSpec, kernel_dir
@@ -52,12 +51,21 @@ def scene_doc(falloff: str, noise: bool, n: int = 12, seed: int = 1, offset=(0.0
             "strength": rng.uniform(-0.3, 1.0, n).tolist(),
         },
         "field": {"falloff": falloff, "threshold": 0.3, "sharpness": 3.0},
-        "camera": {"position": [0, 0, 5], "look_at": [0, 0, 0], "fov_y_deg": 40,
-                   "width": 8, "height": 8},
+        "camera": {
+            "position": [0, 0, 5],
+            "look_at": [0, 0, 0],
+            "fov_y_deg": 40,
+            "width": 8,
+            "height": 8,
+        },
     }
     if noise:
-        doc["field"]["noise"] = {"amplitude": 0.4, "frequency": 2.5, "octaves": 3,
-                                 "offset": [0.3, 1.7, -2.2]}
+        doc["field"]["noise"] = {
+            "amplitude": 0.4,
+            "frequency": 2.5,
+            "octaves": 3,
+            "offset": [0.3, 1.7, -2.2],
+        }
     return Scene.model_validate(doc)
 
 
@@ -118,8 +126,13 @@ def test_perlin_matches_reference(pocl):
     scene = scene_doc("soft", True)
     prg = build(pocl, KernelSpec.for_scene(scene))
     rng = np.random.default_rng(3)
-    c = np.concatenate([rng.uniform(0, 256, (3000, 3)), rng.uniform(0, 4, (1000, 3)),
-                        np.floor(rng.uniform(0, 50, (100, 3)))])
+    c = np.concatenate(
+        [
+            rng.uniform(0, 256, (3000, 3)),
+            rng.uniform(0, 4, (1000, 3)),
+            np.floor(rng.uniform(0, 50, (100, 3))),
+        ]
+    )
     pts = np.zeros((c.shape[0], 4), np.float32)
     pts[:, :3] = c
     out = np.empty_like(pts)

@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import pyopencl as cl
-
 from isomarch.server.render.program import KernelSpec
 from isomarch.server.render.scene import Channel, Falloff, Scene
 
 DOC = {
     "mesh": {"vertices": [[0, 0, 0]], "radius": 1.0},
     "field": {"falloff": "soft", "threshold": 0.3},
-    "camera": {"position": [0, 0, 4], "look_at": [0, 0, 0], "fov_y_deg": 40,
-               "width": 8, "height": 8},
+    "camera": {
+        "position": [0, 0, 4],
+        "look_at": [0, 0, 0],
+        "fov_y_deg": 40,
+        "width": 8,
+        "height": 8,
+    },
 }
 
 
@@ -28,8 +32,11 @@ def test_spec_from_scene():
     spec = KernelSpec.for_scene(s)
     assert spec == KernelSpec(falloff=Falloff.soft, noise=False, method="grid")
     noisy = Scene.model_validate(
-        {**DOC, "field": {**DOC["field"], "noise": {"amplitude": 0.2, "frequency": 2}},
-         "render": {"channels": ["N", "P"]}}
+        {
+            **DOC,
+            "field": {**DOC["field"], "noise": {"amplitude": 0.2, "frequency": 2}},
+            "render": {"channels": ["N", "P"]},
+        }
     )
     ns = KernelSpec.for_scene(noisy)
     assert ns.noise and ns.normals and ns.positions and not ns.cost
@@ -44,8 +51,15 @@ def test_spec_from_scene():
 def test_unused_noise_and_channels_are_absent(pocl):
     bare = pocl.programs.get(KernelSpec(falloff=Falloff.soft, noise=False, method="grid"))
     full = pocl.programs.get(
-        KernelSpec(falloff=Falloff.soft, noise=True, method="grid", normals=True,
-                   positions=True, distance=True, cost=True)
+        KernelSpec(
+            falloff=Falloff.soft,
+            noise=True,
+            method="grid",
+            normals=True,
+            positions=True,
+            distance=True,
+            cost=True,
+        )
     )
     bare_args = arg_names(bare.kernels["im_render_grid"])
     full_args = arg_names(full.kernels["im_render_grid"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from isomarch.server.render.engine import Frame
 from isomarch.server.render.reference import ReferenceImage
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from isomarch.server.render.engine import RenderCancelled
 from isomarch.server.render.reference import render_reference
 from isomarch.server.render.scene import Scene
@@ -13,10 +12,18 @@ from .helpers import compare, scene_size
 
 MINIMAL = {
     "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
-    "field": {"falloff": "soft", "threshold": 0.3,
-              "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2}},
-    "camera": {"position": [0, 0, 4], "look_at": [0, 0, 0], "fov_y_deg": 40,
-               "width": 640, "height": 480},
+    "field": {
+        "falloff": "soft",
+        "threshold": 0.3,
+        "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2},
+    },
+    "camera": {
+        "position": [0, 0, 4],
+        "look_at": [0, 0, 0],
+        "fov_y_deg": 40,
+        "width": 640,
+        "height": 480,
+    },
 }
 
 
@@ -54,11 +61,19 @@ FALLOFFS = {
 def falloff_doc(falloff: str, noise: bool) -> dict:
     p = FALLOFFS[falloff]
     doc = {
-        "mesh": {"vertices": [[-0.45, 0, 0], [0.45, 0.1, 0], [0, 0.5, -0.2]],
-                 "radius": p["radius"], "strength": [1.0, 0.8, -0.3]},
+        "mesh": {
+            "vertices": [[-0.45, 0, 0], [0.45, 0.1, 0], [0, 0.5, -0.2]],
+            "radius": p["radius"],
+            "strength": [1.0, 0.8, -0.3],
+        },
         "field": {"falloff": falloff, "threshold": p["threshold"]},
-        "camera": {"position": [0.3, 0.4, 4], "look_at": [0, 0.1, 0], "fov_y_deg": 35,
-                   "width": 80, "height": 60},
+        "camera": {
+            "position": [0.3, 0.4, 4],
+            "look_at": [0, 0.1, 0],
+            "fov_y_deg": 35,
+            "width": 80,
+            "height": 60,
+        },
         "render": {"channels": ["N"]},
     }
     if noise:
@@ -86,8 +101,14 @@ def one_sphere(center=(0.0, 0.0, 0.0), w=64, h=48, **cam) -> dict:
     return {
         "mesh": {"vertices": [list(center)], "radius": 1.0},
         "field": {"falloff": "soft", "threshold": 0.125},  # (1 - q)^3 = 1/8: q = 1/2
-        "camera": {"position": [0, 0, 5], "look_at": [0, 0, 0], "fov_y_deg": 30, "width": w,
-                   "height": h, **cam},
+        "camera": {
+            "position": [0, 0, 5],
+            "look_at": [0, 0, 0],
+            "fov_y_deg": 30,
+            "width": w,
+            "height": h,
+            **cam,
+        },
     }
 
 
@@ -143,8 +164,13 @@ def test_weak_vertices_surface_between_them_is_found(pocl):
     doc = {
         "mesh": {"vertices": [[-0.15, 0, 0], [0.15, 0, 0]], "radius": 1.0, "strength": 0.5},
         "field": {"falloff": "soft", "threshold": 0.9},
-        "camera": {"position": [0, 0, 2], "look_at": [0, 0, 0], "fov_y_deg": 20,
-                   "width": 64, "height": 48},
+        "camera": {
+            "position": [0, 0, 2],
+            "look_at": [0, 0, 0],
+            "fov_y_deg": 20,
+            "width": 64,
+            "height": 48,
+        },
     }
     scene = make(doc)
     from isomarch.server.render.reference import field_value
@@ -175,12 +201,17 @@ def test_translation_far_from_origin_keeps_relative_accuracy(pocl):
     for off in (0.0, 1e5, 1e7):
         doc = {
             **base,
-            "mesh": {**base["mesh"],
-                     "vertices": [[x + off, y - off / 3, z + off / 2]
-                                  for x, y, z in base["mesh"]["vertices"]]},
-            "camera": {**base["camera"],
-                       "position": [0.3 + off, 0.4 - off / 3, 4 + off / 2],
-                       "look_at": [off, 0.1 - off / 3, off / 2]},
+            "mesh": {
+                **base["mesh"],
+                "vertices": [
+                    [x + off, y - off / 3, z + off / 2] for x, y, z in base["mesh"]["vertices"]
+                ],
+            },
+            "camera": {
+                **base["camera"],
+                "position": [0.3 + off, 0.4 - off / 3, 4 + off / 2],
+                "look_at": [off, 0.1 - off / 3, off / 2],
+            },
         }
         s = make(doc)
         f = pocl.render(s)
@@ -202,11 +233,19 @@ def test_no_surface_gives_an_empty_frame(pocl):
 
 def test_singular_field_has_no_nan_or_inf(pocl):
     doc = {
-        "mesh": {"vertices": [[0, 0, 0], [0, 0, 0], [0.3, 0, 0]], "radius": 0.1,
-                 "strength": [1.0, 1.0, 1e-3]},
+        "mesh": {
+            "vertices": [[0, 0, 0], [0, 0, 0], [0.3, 0, 0]],
+            "radius": 0.1,
+            "strength": [1.0, 1.0, 1e-3],
+        },
         "field": {"falloff": "inverse_square", "threshold": 1.0},
-        "camera": {"position": [0.05, 0.02, 1.0], "look_at": [0, 0, 0], "fov_y_deg": 40,
-                   "width": 48, "height": 36},
+        "camera": {
+            "position": [0.05, 0.02, 1.0],
+            "look_at": [0, 0, 0],
+            "fov_y_deg": 40,
+            "width": 48,
+            "height": 36,
+        },
         "render": {"channels": ["N", "P", "T", "cost"]},
     }
     for method in ("grid", "march"):
@@ -225,16 +264,20 @@ def test_cancel_stops_the_render(pocl):
 def test_front_keeps_every_brick_the_dense_grid_finds_alive(pocl, front):
     """Dense float64 corners on the same lattice: every brick with a sign change (by a margin
     beyond float32 rounding) must be in the front's table."""
-    from isomarch.server.render import prep as P
     from isomarch.server.render.reference import field_value
 
     rng = np.random.default_rng(11)
     doc = {
-        "mesh": {"vertices": rng.uniform(-1, 1, (30, 3)).tolist(),
-                 "radius": rng.uniform(0.15, 0.4, 30).tolist(),
-                 "strength": rng.uniform(0.3, 1.0, 30).tolist()},
-        "field": {"falloff": "wyvill", "threshold": 0.4,
-                  "noise": {"amplitude": 0.3, "frequency": 3.0}},
+        "mesh": {
+            "vertices": rng.uniform(-1, 1, (30, 3)).tolist(),
+            "radius": rng.uniform(0.15, 0.4, 30).tolist(),
+            "strength": rng.uniform(0.3, 1.0, 30).tolist(),
+        },
+        "field": {
+            "falloff": "wyvill",
+            "threshold": 0.4,
+            "noise": {"amplitude": 0.3, "frequency": 3.0},
+        },
         "camera": MINIMAL["camera"],
         "render": {"grid": {"resolution": 48, "front": front}},
     }
@@ -250,7 +293,7 @@ def test_front_keeps_every_brick_the_dense_grid_finds_alive(pocl, front):
     for bx in range(lat.bricks[0]):
         for by in range(lat.bricks[1]):
             for bz in range(lat.bricks[2]):
-                blk = g[bx * b: bx * b + b + 1, by * b: by * b + b + 1, bz * b: bz * b + b + 1]
+                blk = g[bx * b : bx * b + b + 1, by * b : by * b + b + 1, bz * b : bz * b + b + 1]
                 if blk.max() > 1e-5 and blk.min() < -1e-5 and grid.table[bz, by, bx] < 0:
                     missing += 1
     assert missing == 0
