@@ -280,21 +280,16 @@ def _header_value(v: Any) -> str:
 
 
 def stats_headers(stats: dict[str, Any]) -> dict[str, str]:
+    """The documented X-Isomarch-* headers, and X-Isomarch-Stats with every statistic."""
     headers = {
         name: _header_value(stats[key]) for key, name in STAT_HEADERS.items() if key in stats
     }
-    headers["X-Isomarch-Stats"] = json.dumps(
-        stats, separators=(",", ":"), default=str, ensure_ascii=True, allow_nan=False
-    ) if _finite_json(stats) else json.dumps({k: str(v) for k, v in stats.items()})
-    return headers
-
-
-def _finite_json(stats: dict[str, Any]) -> bool:
     try:
-        json.dumps(stats, default=str, allow_nan=False)
-    except ValueError:
-        return False
-    return True
+        everything = json.dumps(stats, separators=(",", ":"), default=str, allow_nan=False)
+    except ValueError:  # a NaN or Inf statistic: as strings, so the header stays valid JSON
+        everything = json.dumps({k: str(v) for k, v in stats.items()}, separators=(",", ":"))
+    headers["X-Isomarch-Stats"] = everything  # ensure_ascii (the default) keeps it latin-1 safe
+    return headers
 
 
 # -- the routes

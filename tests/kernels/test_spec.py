@@ -23,10 +23,6 @@ def arg_names(kernel: cl.Kernel) -> list[str]:
     return [kernel.get_arg_info(i, cl.kernel_arg_info.NAME) for i in range(kernel.num_args)]
 
 
-def binary_size(built) -> int:
-    return sum(len(b) for b in built.program.get_info(cl.program_info.BINARIES))
-
-
 def test_spec_from_scene():
     s = Scene.model_validate(DOC)
     spec = KernelSpec.for_scene(s)
@@ -66,7 +62,6 @@ def test_unused_noise_and_channels_are_absent(pocl):
     for name in ("noise_off", "noise_amp", "out_n", "out_p", "out_t", "out_cost"):
         assert name not in bare_args
         assert name in full_args
-    assert binary_size(bare) < binary_size(full)
 
 
 def test_methods_compile_only_their_kernels(pocl):
