@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi.testclient import TestClient
 
-from .helpers import SCENE, TEST_LIMITS, scene
+from .helpers import SCENE, TEST_LIMITS, api_settings, scene
 
 
 def test_health(client: TestClient) -> None:
@@ -49,3 +49,25 @@ def test_unmatched_paths_share_one_label(make_app) -> None:
         text = c.get("/metrics").text
     assert 'route="unmatched",status="404"} 3.0' in text
     assert "/random/" not in text
+
+
+def test_contexts_and_programs_are_made_once(monkeypatch) -> None:
+    """create_app makes one Renderer (one OpenCL context) per device; requests reuse it and its
+    built programs."""
+    from isomarch.server.app import create_app
+    from isomarch.server.render import engine
+
+    made: list[engine.Renderer] = []
+
+    class Counting(engine.Renderer):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(engine, "Renderer", Counting)
+    with TestClient(create_app(api_settings(devices=["pocl"]))) as c:
+        for _ in range(3):
+            assert c.post("/v1/render", json=SCENE).status_code == 200
+        assert c.post("/v1/render", json=scene(**{"render.channels": ["N"]})).status_code == 200
+    assert len(made) == 1
+    assert len(made[0].programs) == 2, "one program per kernel variant, not per request"
