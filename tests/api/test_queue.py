@@ -17,6 +17,7 @@ import httpx
 import pytest
 from fastapi import FastAPI
 from isomarch.server.render.engine import Renderer
+from isomarch.server.render.exr import decode_exr
 
 from .helpers import SCENE, scene
 
@@ -181,4 +182,5 @@ async def test_concurrent_renders_all_succeed(make_app) -> None:
     async with serving(app) as c:
         rs = await asyncio.gather(*(c.post("/v1/render", json=SCENE) for _ in range(6)))
     assert [r.status_code for r in rs] == [200] * 6
-    assert len({r.headers["etag"] for r in rs}) == 1
+    alphas = [decode_exr(r.content)[1]["A"] for r in rs]
+    assert all((a == alphas[0]).all() for a in alphas)

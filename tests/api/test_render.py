@@ -44,13 +44,21 @@ def test_render_answers_an_exr_with_its_statistics(client: TestClient) -> None:
     assert alpha[0, 0] == 0.0, "and not the corner"
 
 
-def test_the_same_scene_gives_the_same_etag(client: TestClient) -> None:
+def test_the_same_scene_gives_the_same_pixels(client: TestClient) -> None:
+    """The ETag hashes the file, whose header carries this render's timings; the pixels of two
+    renders of one scene are identical."""
     a = client.post("/v1/render", json=SCENE)
     b = client.post("/v1/render", json=SCENE)
     assert a.status_code == b.status_code == 200
-    assert a.headers["etag"] == b.headers["etag"]
+    for r in (a, b):
+        assert r.headers["etag"] == '"' + hashlib.sha256(r.content).hexdigest()[:32] + '"'
+    _, ca = decode_exr(a.content)
+    _, cb = decode_exr(b.content)
+    for name in ca:
+        np.testing.assert_array_equal(ca[name], cb[name], err_msg=name)
     c = client.post("/v1/render", json=scene(**{"camera.position": [0, 0.5, 4]}))
-    assert c.headers["etag"] != a.headers["etag"]
+    _, cc = decode_exr(c.content)
+    assert not np.array_equal(cc["Z"], ca["Z"])
 
 
 def test_requested_channels_are_in_the_file(client: TestClient) -> None:

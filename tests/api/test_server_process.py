@@ -92,7 +92,8 @@ def test_served_over_a_socket(server: str) -> None:
         files = {"scene": (None, json.dumps(SCENE), "application/json"),
                  "mesh": ("m.obj", b"v -0.4 0 0\nv 0.4 0 0\n", "model/obj")}
         r2 = c.post("/v1/render", files=files)
-        assert r2.status_code == 200 and r2.headers["etag"] == r.headers["etag"]
+        assert r2.status_code == 200, r2.text
+        assert (decode_exr(r2.content)[1]["Z"] == channels["Z"]).all()
 
         bad = c.post("/v1/render", json=scene(**{"camera.width": 200}))
         assert bad.status_code == 422 and bad.json()["setting"] == "max_pixels"
