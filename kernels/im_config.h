@@ -65,6 +65,9 @@
 #endif
 #define IM_BRICK_CORNERS ((IM_BRICK + 1) * (IM_BRICK + 1) * (IM_BRICK + 1))
 
+/* The grid's regula falsi on the true field stops once its bracket is this many cells long. */
+#define IM_REFINE_TOL 1e-3f
+
 /* The singular floor of inverse_square: k(q) = 1 / max(q, IM_Q_FLOOR) (FIELD.md). */
 #define IM_Q_FLOOR 1e-12f
 

@@ -177,7 +177,8 @@ inline float im_march_cell(const im_field_t *fld, im_ray_t r, const float c[8], 
             *cost += bisect_iters;
             float t = 0.5f * (lo + hi);
             if (refine_iters > 0)
-                t = im_refine_true(fld, r, t, in_lo, 0.5f * (sb - sa), refine_iters, cost);
+                t = im_refine_true(fld, r, t, in_lo, 0.5f * (sb - sa), refine_iters,
+                                   IM_REFINE_TOL / inv_cell, cost);
             return t;
         }
         fa = fb;

@@ -17,10 +17,10 @@ inline float im_trilerp(const float c[8], float3 u)
     return mix(mix(x00, x10, u.y), mix(x01, x11, u.y), u.z);
 }
 
-/* Illinois regula falsi on the true field inside [a, b] where ga and gb differ in sign.
- * Keeps the bracket, so it never leaves the interval that the bisection established. */
+/* Illinois regula falsi on the true field inside [a, b] where ga and gb differ in sign, until
+ * the bracket is shorter than tol. Keeps the bracket, so it never leaves the interval found. */
 inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, float ga, float gb,
-                         int iters, int *cost)
+                         int iters, float tol, int *cost)
 {
     int side = 0;
     for (int k = 0; k < iters; ++k) {
@@ -38,7 +38,7 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
             if (side == 1) gb *= 0.5f;
             side = 1;
         }
-        if (b - a <= 1e-7f * fmax(fabs(a), fabs(b))) break;
+        if (b - a <= tol || gc == 0.0f) break;
     }
     float denom = gb - ga;
     float c = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);
@@ -50,9 +50,10 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
  * substep's bracket: search outward from t, doubling the step (first step `step`, six
  * doublings cover 64 times it), towards the side the sign of F at t points to, then polish
  * the bracket by regula falsi. Keeps t if F shows no sign change nearby (a sub-cell feature of
- * the interpolant only). `before` is the sign (1 inside) of the ray before the crossing. */
+ * the interpolant only). `before` is the sign (1 inside) of the ray before the crossing; the
+ * polish stops once the bracket is shorter than `tol` (the secant inside it is then closer). */
 inline float im_refine_true(const im_field_t *fld, im_ray_t r, float t, int before, float step,
-                            int iters, int *cost)
+                            int iters, float tol, int *cost)
 {
     float gt = im_g(fld, r, t);
     ++*cost;
@@ -63,8 +64,8 @@ inline float im_refine_true(const im_field_t *fld, im_ray_t r, float t, int befo
         float gb = im_g(fld, r, b);
         ++*cost;
         if ((gb > 0.0f) != (ga > 0.0f))
-            return dir > 0.0f ? im_illinois(fld, r, a, b, ga, gb, iters, cost)
-                              : im_illinois(fld, r, b, a, gb, ga, iters, cost);
+            return dir > 0.0f ? im_illinois(fld, r, a, b, ga, gb, iters, tol, cost)
+                              : im_illinois(fld, r, b, a, gb, ga, iters, tol, cost);
         a = b;
         ga = gb;
         step *= 2.0f;
