@@ -71,16 +71,13 @@ class Deadline:
 
     def __post_init__(self) -> None:
         self._flag = threading.Event()
-        self.fired = False
 
     def cancel(self) -> None:
+        """Make the next poll true whatever the clock says (the request went away)."""
         self._flag.set()
 
     def __call__(self) -> bool:
-        if self._flag.is_set() or self.clock() >= self.at:
-            self.fired = True
-            return True
-        return False
+        return self._flag.is_set() or self.clock() >= self.at
 
 
 @dataclass
@@ -145,12 +142,8 @@ class RenderPool:
     async def render(
         self, fn: Callable[[RendererLike, Deadline], T], *, budget_s: float, grace_s: float
     ) -> tuple[T, Job]:
-        """Run ``fn(renderer, cancel)``; ``cancel`` turns true once ``budget_s`` has passed."""
-        return await self._run(fn, budget_s=budget_s, grace_s=grace_s)
-
-    async def _run(
-        self, fn: Callable[[RendererLike, Deadline], T], *, budget_s: float | None, grace_s: float
-    ) -> tuple[T, Job]:
+        """Run ``fn(renderer, cancel)`` on a free renderer's thread; ``cancel`` turns true once
+        ``budget_s`` has passed. Raises :class:`QueueFull` or :class:`RenderTimedOut`."""
         if self._free is None or self._executor is None:
             raise RuntimeError("the render pool is not started")
         free = self._free
@@ -172,9 +165,7 @@ class RenderPool:
         self.running += 1
         self.on_change(self)
         t_start = self.clock()
-        deadline = Deadline(
-            at=math.inf if budget_s is None else t_start + budget_s, clock=self.clock
-        )
+        deadline = Deadline(at=t_start + budget_s, clock=self.clock)
         loop = asyncio.get_running_loop()
         fut = loop.run_in_executor(self._executor, fn, renderer, deadline)
 
@@ -192,15 +183,14 @@ class RenderPool:
 
         fut.add_done_callback(_release)
         try:
-            if budget_s is None:
-                result = await asyncio.shield(fut)
-            else:
-                result = await asyncio.wait_for(asyncio.shield(fut), timeout=budget_s + grace_s)
+            # shield: on timeout the thread keeps running (it cannot be stopped mid-kernel);
+            # _release puts the renderer back when it returns
+            result = await asyncio.wait_for(asyncio.shield(fut), timeout=budget_s + grace_s)
         except TimeoutError:
             deadline.cancel()
-            raise RenderTimedOut(budget_s or 0.0, self.clock() - t_start, stopped=False) from None
+            raise RenderTimedOut(budget_s, self.clock() - t_start, stopped=False) from None
         except self.cancelled:
-            raise RenderTimedOut(budget_s or 0.0, self.clock() - t_start, stopped=True) from None
+            raise RenderTimedOut(budget_s, self.clock() - t_start, stopped=True) from None
         except asyncio.CancelledError:
             deadline.cancel()  # the request went away: stop the render at the next launch
             raise
