@@ -38,7 +38,7 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
             if (side == 1) gb *= 0.5f;
             side = 1;
         }
-        if (b - a <= tol || gc == 0.0f) break;
+        if (b - a <= tol) break;
     }
     float denom = gb - ga;
     float c = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);
