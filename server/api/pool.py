@@ -119,6 +119,12 @@ class RenderPool:
     def capacity(self) -> int:
         return len(self.renderers) + self.queue_size
 
+    def admit_or_raise(self) -> None:
+        """Raise :class:`QueueFull` now if a render would be refused (load shedding before the
+        body is read; :meth:`render` checks again)."""
+        if self.running + self.waiting >= self.capacity:
+            raise QueueFull(self.retry_after_s(), "the render queue is full")
+
     # -- life cycle: the asyncio objects belong to the serving loop
     def start(self) -> None:
         self._free = asyncio.Queue()
@@ -147,8 +153,7 @@ class RenderPool:
         if self._free is None or self._executor is None:
             raise RuntimeError("the render pool is not started")
         free = self._free
-        if self.running + self.waiting >= self.capacity:
-            raise QueueFull(self.retry_after_s(), "the render queue is full")
+        self.admit_or_raise()
         t_queued = self.clock()
         self.waiting += 1
         self.on_change(self)

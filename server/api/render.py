@@ -151,7 +151,8 @@ RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {
     **COMMON_ERRORS,
     503: _error(
         "Every device is busy and the queue is full (or the wait passed queue_timeout_s). "
-        "Retry after the number of seconds in Retry-After.",
+        "Retry after the number of seconds in Retry-After. A full queue is answered before "
+        "the body is read, so this may come before a 4xx for the same body.",
         {"Retry-After": _header("seconds to wait before retrying", "integer")},
     ),
     504: _error(
@@ -292,6 +293,17 @@ def stats_headers(stats: dict[str, Any]) -> dict[str, str]:
     return headers
 
 
+def _queue_full_error(svc: Service, exc: QueueFull) -> ApiError:
+    return ApiError(
+        503,
+        "queue_full",
+        f"{exc.reason}; retry after {exc.retry_after_s} s",
+        limit=svc.pool.capacity,
+        setting="queue_size",
+        headers={"Retry-After": str(exc.retry_after_s)},
+    )
+
+
 # -- the routes
 @router.post(
     "/render",
@@ -302,9 +314,13 @@ def stats_headers(stats: dict[str, Any]) -> dict[str, str]:
     openapi_extra={"requestBody": SCENE_REQUEST_BODY},
 )
 async def render_frame(request: Request, svc: ServiceDep) -> Response:
-    scene, _ = await _admit(request, svc)
     settings = svc.settings
     m = svc.metrics
+    try:
+        svc.pool.admit_or_raise()  # shed load first: a full queue costs no work on the body
+    except QueueFull as exc:
+        raise _queue_full_error(svc, exc) from None
+    scene, _ = await _admit(request, svc)
 
     def work(renderer: RendererLike, cancel: Deadline) -> tuple[dict[str, Any], bytes, float]:
         frame = renderer.render(scene, cancel=cancel)
@@ -317,14 +333,7 @@ async def render_frame(request: Request, svc: ServiceDep) -> Response:
             work, budget_s=settings.render_timeout_s, grace_s=settings.render_grace_s
         )
     except QueueFull as exc:
-        raise ApiError(
-            503,
-            "queue_full",
-            f"{exc.reason}; retry after {exc.retry_after_s} s",
-            limit=svc.pool.capacity,
-            setting="queue_size",
-            headers={"Retry-After": str(exc.retry_after_s)},
-        ) from None
+        raise _queue_full_error(svc, exc) from None
     except RenderTimedOut as exc:
         m.renders.labels("timeout").inc()
         how = "stopped" if exc.stopped else "abandoned (its last kernel is still running)"

@@ -110,6 +110,9 @@ async def test_a_full_queue_answers_503_with_retry_after(make_app, pocl: Rendere
         body = third.json()
         assert body["code"] == "queue_full" and body["setting"] == "queue_size"
         assert body["limit"] == 2
+        # load is shed before the body is read: even a broken body gets the 503
+        broken = await c.post("/v1/render", content=b"{", headers={"content-type": "x/y"})
+        assert broken.status_code == 503
         # a check is never queued
         assert (await c.post("/v1/render/check", json=SCENE)).status_code == 200
 
@@ -118,7 +121,7 @@ async def test_a_full_queue_answers_503_with_retry_after(make_app, pocl: Rendere
         assert (await second).status_code == 200
         assert pool.running == 0 and pool.waiting == 0
         metrics = (await c.get("/metrics")).text
-        assert 'isomarch_errors_total{code="queue_full"} 1.0' in metrics
+        assert 'isomarch_errors_total{code="queue_full"} 2.0' in metrics
 
 
 async def test_a_long_wait_for_a_device_answers_503(make_app, pocl: Renderer) -> None:
