@@ -10,6 +10,7 @@ from isomarch.server.render.noise import (
     GRAD_VECTORS,
     PERLIN_SLOPE_BOUND,
     PERM,
+    fade,
     fbm,
     fbm_gradient,
     grad,
@@ -17,6 +18,7 @@ from isomarch.server.render.noise import (
     perlin_gradient,
 )
 from isomarch.server.render.scene import Noise
+from scipy.optimize import minimize
 
 # The table as printed in ImprovedNoise.java (https://mrl.nyu.edu/~perlin/noise/), typed apart
 # from the module's copy so that a slip in either shows.
@@ -188,3 +190,21 @@ def test_fbm_gradient_matches_finite_differences():
         [(fbm(p + eps * e, NOISE) - fbm(p - eps * e, NOISE)) / (2 * eps) for e in np.eye(3)], -1
     )
     np.testing.assert_allclose(g, fd, rtol=0, atol=1e-6)
+
+
+def test_perlin_bound_holds_for_every_gradient_choice():
+    # At a point of a cell, noise is at most sum_c W_c max_g g . (r - c) over any hash table;
+    # its maximum (about 1.0364 at (0.5, 0.48, 0.36)) must stay under the bound culling uses.
+    edges = np.unique(GRAD_VECTORS, axis=0)
+    corners = np.array([[(c >> a) & 1 for a in range(3)] for c in range(8)])
+
+    def worst(r: np.ndarray) -> float:
+        r = np.clip(r, 0.0, 1.0)
+        s = fade(r)
+        weights = np.prod(np.where(corners == 1, s, 1 - s), axis=1)
+        return float(weights @ np.max((r - corners) @ edges.T, axis=1))
+
+    grid = np.stack(np.meshgrid(*[np.linspace(0, 1, 9)] * 3), -1).reshape(-1, 3)
+    start = grid[np.argmax([worst(r) for r in grid])]
+    best = -minimize(lambda r: -worst(r), start, method="Nelder-Mead").fun
+    assert 1.0 < best < Noise.PERLIN_BOUND
