@@ -9,7 +9,7 @@ defaults that give a good image of the minimal FIELD.md document.
 from __future__ import annotations
 
 import math
-from enum import Enum
+from enum import StrEnum
 from typing import Annotated, ClassVar, Literal
 
 import numpy as np
@@ -32,7 +32,7 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class Falloff(str, Enum):
+class Falloff(StrEnum):
     """The kernel k(q) of FIELD.md section 2, with q = |p - v|^2 / R^2."""
 
     linear = "linear"
@@ -47,7 +47,7 @@ class Falloff(str, Enum):
         return self in (Falloff.linear, Falloff.soft, Falloff.wyvill)
 
 
-class Channel(str, Enum):
+class Channel(StrEnum):
     """Optional output channel groups (R, G, B, A, Z are always written)."""
 
     N = "N"  # world-space outward unit normal: N.X, N.Y, N.Z
@@ -112,8 +112,8 @@ class Noise(_Model):
     gain: Annotated[float, Field(ge=0, le=4, allow_inf_nan=False)] = 0.5
     offset: Vec3 = (0.0, 0.0, 0.0)
 
-    #: |perlin(p)| <= PERLIN_BOUND for improved noise (the true maximum is 1.0 in theory and
-    #: about 0.97 in practice; the bound is kept loose so culling stays conservative).
+    #: |perlin(p)| <= PERLIN_BOUND for improved noise: the maximum over all corner gradients
+    #: is about 1.0364 (Perlin's table reaches at least 1.0063), so culling stays conservative.
     PERLIN_BOUND: ClassVar[float] = 1.05
 
     def fbm_bound(self) -> float:
