@@ -91,5 +91,11 @@ def serve(
     sys.exit(0)
 
 
+# `isomarch-server render SCENE.json -o OUT.exr`: one frame locally, no server
+from .render_command import render_command  # noqa: E402
+
+app.command("render")(render_command)
+
+
 def main() -> None:
     app()
