@@ -186,8 +186,8 @@ paths:
                 $ref: '#/components/schemas/Error'
         '503':
           description: Every device is busy and the queue is full (or the wait passed queue_timeout_s).
-            Retry after the number of seconds in Retry-After. A full queue is answered before the body
-            is read, so this may come before a 4xx for the same body.
+            Retry after the number of seconds in Retry-After. A full queue is answered as soon as the
+            body is read, so this may come before a 422 for the same body.
           headers:
             Retry-After:
               description: seconds to wait before retrying

@@ -151,8 +151,8 @@ RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {
     **COMMON_ERRORS,
     503: _error(
         "Every device is busy and the queue is full (or the wait passed queue_timeout_s). "
-        "Retry after the number of seconds in Retry-After. A full queue is answered before "
-        "the body is read, so this may come before a 4xx for the same body.",
+        "Retry after the number of seconds in Retry-After. A full queue is answered as soon "
+        "as the body is read, so this may come before a 422 for the same body.",
         {"Retry-After": _header("seconds to wait before retrying", "integer")},
     ),
     504: _error(
@@ -254,9 +254,20 @@ def check_cost_limits(scene: Scene, estimate: dict[str, Any], svc: Service) -> N
         )
 
 
-async def _admit(request: Request, svc: Service) -> tuple[Scene, dict[str, Any]]:
-    """Every gate up to the queue; the scene and the renderer's cost estimate."""
+async def _admit(
+    request: Request, svc: Service, shed: bool = False
+) -> tuple[Scene, dict[str, Any]]:
+    """Every gate up to the queue; the scene and the renderer's cost estimate.
+
+    With ``shed``, a full queue is answered right after the body is read (never before: a
+    response to a body still being sent gets the connection reset under the client), so a
+    refused request costs no validation and no estimate."""
     upload = await read_scene_upload(request, _body_limits(svc))
+    if shed:
+        try:
+            svc.pool.admit_or_raise()
+        except QueueFull as exc:
+            raise _queue_full_error(svc, exc) from None
     scene = build_scene(upload, svc.settings.max_vertices)
     check_cheap_limits(scene, svc)
     estimate = await anyio.to_thread.run_sync(svc.pool.renderers[0].estimate, scene)
@@ -316,11 +327,7 @@ def _queue_full_error(svc: Service, exc: QueueFull) -> ApiError:
 async def render_frame(request: Request, svc: ServiceDep) -> Response:
     settings = svc.settings
     m = svc.metrics
-    try:
-        svc.pool.admit_or_raise()  # shed load first: a full queue costs no work on the body
-    except QueueFull as exc:
-        raise _queue_full_error(svc, exc) from None
-    scene, _ = await _admit(request, svc)
+    scene, _ = await _admit(request, svc, shed=True)
 
     def work(renderer: RendererLike, cancel: Deadline) -> tuple[dict[str, Any], bytes, float]:
         frame = renderer.render(scene, cancel=cancel)

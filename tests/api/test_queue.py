@@ -110,8 +110,10 @@ async def test_a_full_queue_answers_503_with_retry_after(make_app, pocl: Rendere
         body = third.json()
         assert body["code"] == "queue_full" and body["setting"] == "queue_size"
         assert body["limit"] == 2
-        # load is shed before the body is read: even a broken body gets the 503
+        # load is shed once the body is read, before it is validated
         broken = await c.post("/v1/render", content=b"{", headers={"content-type": "x/y"})
+        assert broken.status_code == 415
+        broken = await c.post("/v1/render", json={"not": "a scene"})
         assert broken.status_code == 503
         # a check is never queued
         assert (await c.post("/v1/render/check", json=SCENE)).status_code == 200
