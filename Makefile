@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: run test test-slow test-all bench report lint clean venv
+.PHONY: run test test-slow test-all bench report report-smoke lint clean venv
 
 venv: $(STAMP)
 
@@ -30,6 +30,13 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/bench_grid.py
+
+# the work-precision report of every scene in bench/scenes/ (issue 3): plots, table, JSON
+report: $(STAMP)
+	$(PY) bench/report.py --out bench/results/report
+
+report-smoke: $(STAMP)
+	$(PY) bench/report.py --smoke --out bench/results/tmp/report-smoke
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check server client tests bench
