@@ -55,6 +55,8 @@ class Phase:
     latencies: list[float] = field(default_factory=list)
     bad: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    server_cpu_s: float = float("nan")
+    client_cpu_s: float = float("nan")
 
     @property
     def frames(self) -> int:
@@ -73,6 +75,13 @@ def rss_mb(pid: int) -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (threads included)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def free_port() -> int:
@@ -143,7 +152,9 @@ async def client_loop(c: httpx.AsyncClient, body: bytes, phase: Phase, stop_at: 
 
 
 async def run_phase(url: str, phase: Phase, duration: float, body: bytes, backoff: str,
-                    token: str | None) -> None:
+                    token: str | None, pid: int | None) -> None:
+    cpu0 = cpu_s(pid) if pid else float("nan")
+    me0 = time.process_time()
     limits = httpx.Limits(max_connections=phase.clients, max_keepalive_connections=phase.clients)
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     counter = [0]
@@ -154,14 +165,21 @@ async def run_phase(url: str, phase: Phase, duration: float, body: bytes, backof
         await asyncio.gather(*(client_loop(c, body, phase, stop_at, backoff, counter)
                                for _ in range(phase.clients)))
         phase.seconds = time.monotonic() - t0
+    phase.server_cpu_s = (cpu_s(pid) if pid else float("nan")) - cpu0
+    phase.client_cpu_s = time.process_time() - me0
 
 
 def report(p: Phase) -> str:
     fps = p.frames / p.seconds if p.seconds else 0.0
     codes = ", ".join(f"{k}: {v}" for k, v in sorted(p.statuses.items(), key=str))
+    per_frame = 1e3 * p.server_cpu_s / p.frames if p.frames else float("nan")
+    ncpu = os.cpu_count() or 1
     return (f"{p.name:>12}  {p.clients:3d} client(s)  {p.seconds:6.1f} s  "
             f"{p.frames:7d} frames  {fps:8.1f} frames/s  "
-            f"p50 {1e3 * p.pct(0.5):7.1f} ms  p95 {1e3 * p.pct(0.95):7.1f} ms  [{codes}]")
+            f"p50 {1e3 * p.pct(0.5):7.1f} ms  p95 {1e3 * p.pct(0.95):7.1f} ms  [{codes}]\n"
+            f"{'':>14}CPU: server {p.server_cpu_s:6.1f} s ({per_frame:.1f} ms/frame), "
+            f"load client {p.client_cpu_s:6.1f} s, of {ncpu * p.seconds:.0f} core-s "
+            f"({ncpu} cores)")
 
 
 def main() -> int:
@@ -201,6 +219,7 @@ def main() -> int:
                                 **({"Authorization": f"Bearer {args.token}"}
                                    if args.token else {})})
         pid = proc.pid if proc else None
+        print(f"machine load average before the run: {os.getloadavg()[0]:.2f}")
         rss: list[tuple[float, float]] = []
 
         async def sample_rss(stop: asyncio.Event) -> None:
@@ -217,8 +236,9 @@ def main() -> int:
         async def run_all() -> None:
             stop = asyncio.Event()
             sampler = asyncio.create_task(sample_rss(stop))
-            await run_phase(url, single, args.single_duration, body, args.backoff, args.token)
-            await run_phase(url, many, args.duration, body, args.backoff, args.token)
+            await run_phase(url, single, args.single_duration, body, args.backoff, args.token,
+                            pid)
+            await run_phase(url, many, args.duration, body, args.backoff, args.token, pid)
             stop.set()
             await sampler
 
@@ -240,11 +260,12 @@ def main() -> int:
         for msg in collections.Counter(p.bad).most_common(5):
             print(f"  BAD ({p.name}): {msg[1]} x {msg[0]}")
     figures = {
-        "single": {"frames_per_s": single.frames / single.seconds, "statuses": dict(
-            (str(k), v) for k, v in single.statuses.items())},
-        "concurrent": {"clients": args.clients,
-                       "frames_per_s": many.frames / many.seconds,
-                       "statuses": {str(k): v for k, v in many.statuses.items()}},
+        p.name: {"clients": p.clients, "seconds": p.seconds,
+                 "frames_per_s": p.frames / p.seconds if p.seconds else 0.0,
+                 "p50_ms": 1e3 * p.pct(0.5), "p95_ms": 1e3 * p.pct(0.95),
+                 "server_cpu_s": p.server_cpu_s, "client_cpu_s": p.client_cpu_s,
+                 "statuses": {str(k): v for k, v in p.statuses.items()}}
+        for p in (single, many)
     }
     if rss:
         start, end = rss[0][1], rss[-1][1]
