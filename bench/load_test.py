@@ -6,9 +6,9 @@ latency percentiles, every status code seen, and the server's RSS over the run. 
 (exit 0) when every response is a 200 with an EXR file or a documented 503 with Retry-After,
 and the RSS at the end is within ``--rss-slack-mb`` of the RSS after the warm-up.
 
-A client that gets a 503 waits before retrying: Retry-After with ``--backoff retry-after``
-(whole seconds, as HTTP has them), or a short jittered pause by default, which keeps the queue
-fed the way a pool of impatient clients does.
+A client that gets a 503 waits before retrying: the Retry-After seconds by default, as a client
+should, or with ``--backoff SECONDS`` a short jittered pause, the way impatient clients hammer
+(more 503s, more client CPU, and on this 2-core machine fewer frames).
 
     .venv/bin/python bench/load_test.py                 # 1 client 15 s, then 32 clients 60 s
     .venv/bin/python bench/load_test.py --clients 8 --duration 10 --single-duration 5
@@ -191,7 +191,7 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=32)
     ap.add_argument("--height", type=int, default=24)
     ap.add_argument("--queue-size", type=int, default=8, help="ISOMARCH_QUEUE_SIZE of the server")
-    ap.add_argument("--backoff", default="0.05",
+    ap.add_argument("--backoff", default="retry-after",
                     help="after a 503: 'retry-after', or a pause in seconds (jittered)")
     ap.add_argument("--url", help="use a running server (loopback only) instead of starting one")
     ap.add_argument("--token", default=os.environ.get("ISOMARCH_TOKEN"))
