@@ -777,13 +777,13 @@ components:
           type: array
         radius:
           anyOf:
-          - exclusiveMinimum: 0
+          - minimum: 1.0e-15
             type: number
           - items:
-              exclusiveMinimum: 0
+              minimum: 1.0e-15
               type: number
             type: array
-          description: support radius R > 0, one number or one per vertex
+          description: support radius R >= 1e-15, one number or one per vertex
           title: Radius
         strength:
           anyOf:

@@ -64,9 +64,11 @@
 #error "IM_BRICK must be in [2, 16]"
 #endif
 #define IM_BRICK_CORNERS ((IM_BRICK + 1) * (IM_BRICK + 1) * (IM_BRICK + 1))
+/* 32-bit words of a brick's alive-cell mask (one bit per cell, x fastest). */
+#define IM_MASK_WORDS ((IM_BRICK * IM_BRICK * IM_BRICK + 31) / 32)
 
 /* The grid's regula falsi on the true field stops once its bracket is this many cells long. */
-#define IM_REFINE_TOL 1e-3f
+#define IM_REFINE_TOL 1e-2f
 
 /* The singular floor of inverse_square: k(q) = 1 / max(q, IM_Q_FLOOR) (FIELD.md). */
 #define IM_Q_FLOOR 1e-12f

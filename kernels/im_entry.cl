@@ -140,17 +140,34 @@ __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const 
     corners[gid] = im_field(&fld, p) - threshold;
 }
 
-/* alive[k] = 1 when brick k's corners are not all of one sign (then some cell's are not). */
-__kernel void im_alive_bricks(__global const float *corners, const int n, __global uchar *alive)
+/* alive[k] = 1 when brick k's corners are not all of one sign (then some cell's are not), and
+ * masks[k] holds one bit per cell of brick k: set when that cell's 8 corners differ in sign. */
+__kernel void im_alive_bricks(__global const float *corners, const int n, __global uchar *alive,
+                              __global uint *masks)
 {
     int k = get_global_id(0);
     if (k >= n) return;
     __global const float *c = corners + (size_t)k * IM_BRICK_CORNERS;
-    int pos = 0, neg = 0;
-    for (int i = 0; i < IM_BRICK_CORNERS; ++i) {
-        if (c[i] > 0.0f) pos = 1; else neg = 1;
+    const int E = IM_BRICK + 1;
+    uint any = 0;
+    for (int w = 0; w < IM_MASK_WORDS; ++w) {
+        uint bits = 0;
+        for (int b = 0; b < 32; ++b) {
+            int cell = w * 32 + b;
+            if (cell >= IM_BRICK * IM_BRICK * IM_BRICK) break;
+            int x = cell % IM_BRICK, y = (cell / IM_BRICK) % IM_BRICK, z = cell / (IM_BRICK * IM_BRICK);
+            int base = (z * E + y) * E + x;
+            int pos = 0, neg = 0;
+            for (int q = 0; q < 8; ++q) {
+                float v = c[base + (q & 1) + ((q >> 1) & 1) * E + ((q >> 2) & 1) * E * E];
+                if (v > 0.0f) pos = 1; else neg = 1;
+            }
+            if (pos & neg) bits |= 1u << b;
+        }
+        masks[(size_t)k * IM_MASK_WORDS + w] = bits;
+        any |= bits;
     }
-    alive[k] = (uchar)(pos & neg);
+    alive[k] = any != 0;
 }
 
 /* Marches the trilinear interpolant of one alive cell over [ta, tb]; returns the hit t or -1. */
@@ -191,6 +208,7 @@ inline float im_march_cell(const im_field_t *fld, im_ray_t r, const float c[8], 
 /* The grid method, one work-item per pixel of rows [row0, row0 + global_size(1)). */
 __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, const int4 bdims,
                              __global const int *brick_table, __global const float *corners,
+                             __global const uint *masks,
                              const int substeps, const int bisect_iters, const int refine_iters,
                              const float z_background, IM_OUT_ARGS)
 {
@@ -213,14 +231,17 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
             int slot = brick_table[(bd.cell.z * bdims.y + bd.cell.y) * bdims.x + bd.cell.x];
             if (slot >= 0 && tb_out > bd.t) {
                 __global const float *bc = corners + (size_t)slot * IM_BRICK_CORNERS;
+                __global const uint *bm = masks + (size_t)slot * IM_MASK_WORDS;
                 int3 clo = bd.cell * IM_BRICK, chi = clo + (IM_BRICK - 1);
                 im_dda_t cd;
                 im_dda_init(&cd, r, bd.t, cell, clo, chi);
                 for (int cguard = 3 * IM_BRICK + 3; cguard > 0; --cguard) {
                     float tc_out = fmin(im_dda_exit(&cd), tb_out);
-                    if (tc_out > cd.t) {
+                    int3 l = cd.cell - clo;
+                    int li = (l.z * IM_BRICK + l.y) * IM_BRICK + l.x;
+                    /* the alive mask spares the 8 corner loads of cells without a crossing */
+                    if (tc_out > cd.t && ((bm[li >> 5] >> (li & 31)) & 1u)) {
                         const int E = IM_BRICK + 1;
-                        int3 l = cd.cell - clo;
                         int base = (l.z * E + l.y) * E + l.x;
                         float c[8] = {bc[base], bc[base + 1], bc[base + E], bc[base + E + 1],
                                       bc[base + E * E], bc[base + E * E + 1],

@@ -32,7 +32,7 @@ import pyopencl as cl
 import pyopencl.cltypes as clt
 
 from . import prep as P
-from .program import BRICK, BuiltProgram, KernelSpec, ProgramCache
+from .program import BRICK, MASK_WORDS, BuiltProgram, KernelSpec, ProgramCache
 from .scene import Camera, Channel, Falloff, Scene
 
 FLT_MAX = float(np.finfo(np.float32).max)
@@ -58,10 +58,15 @@ class Frame:
         """The frame as an OpenEXR file in memory (see exr.encode_exr)."""
         from .exr import encode_exr
 
+        # Timings vary run to run; leaving them out keeps the file (and its ETag) a function of
+        # the scene alone. They are in Frame.stats and the service's response headers.
         header = {
             f"isomarch/{k}": v
             for k, v in self.stats.items()
-            if isinstance(v, (int, float, str)) and not isinstance(v, bool)
+            if isinstance(v, (int, float, str))
+            and not isinstance(v, bool)
+            and not k.endswith("_s")
+            and k != "program_cached"
         }
         return encode_exr(self.channels, self.camera, compression=compression, extra_header=header)
 
@@ -78,6 +83,7 @@ class GridState:
     visited: int  # boxes (octree) or bricks (vertex front) classified
     waves: int  # octree levels or breadth-first waves
     corners_dev: cl.Buffer | None
+    masks_dev: cl.Buffer | None  # per kept brick, one bit per cell that holds a crossing
 
 
 def list_devices() -> list[dict[str, str | bool]]:
@@ -355,7 +361,7 @@ class Renderer:
         nb = lat.bricks
         table = np.full(nb[2] * nb[1] * nb[0], -1, dtype=np.int32)
         k = kept.shape[0]
-        corners_dev = None
+        corners_dev = masks_dev = None
         alive = np.zeros(k, dtype=bool)
         if k:
             ncorn = (BRICK + 1) ** 3
@@ -373,8 +379,9 @@ class Renderer:
                 corners_dev,
             )
             alive_dev = self._out(k)
+            masks_dev = self._out(4 * k * MASK_WORDS)
             built.kernels["im_alive_bricks"](
-                self.queue, (k,), None, corners_dev, np.int32(k), alive_dev
+                self.queue, (k,), None, corners_dev, np.int32(k), alive_dev, masks_dev
             )
             alive8 = np.empty(k, dtype=np.uint8)
             cl.enqueue_copy(self.queue, alive8, alive_dev)
@@ -390,6 +397,7 @@ class Renderer:
             visited=n_visited,
             waves=waves,
             corners_dev=corners_dev,
+            masks_dev=masks_dev,
         )
 
     # ---------------------------------------------------------------- public API
@@ -560,11 +568,13 @@ class Renderer:
             assert grid is not None
             kern = built.kernels["im_render_grid"]
             corners = grid.corners_dev if grid.corners_dev is not None else self._out(4)
+            masks = grid.masks_dev if grid.masks_dev is not None else self._out(4)
             method_args = [
                 np.float32(lat.cell),
                 _i4(lat.bricks),
                 self._buf(grid.table.ravel()),
                 corners,
+                masks,
                 np.int32(rs.grid.substeps),
                 np.int32(rs.bisect_iters),
                 np.int32(rs.refine_iters),

@@ -25,8 +25,9 @@ FALLOFF_IDS = {
     Falloff.inverse_square: 4,
 }
 
-#: Cells along each edge of a brick (IM_BRICK).
+#: Cells along each edge of a brick (IM_BRICK), and the words of its alive-cell mask.
 BRICK = 8
+MASK_WORDS = (BRICK**3 + 31) // 32
 
 
 def kernel_dir() -> Path:

@@ -26,6 +26,8 @@ Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
 
 #: Largest |coordinate| accepted (FIELD.md section 1 promises accuracy up to 1e7).
 MAX_COORD = 1.0e8
+#: Smallest radius accepted: 1 / R^2 must stay a finite float32 (and a normal one).
+MIN_RADIUS = 1.0e-15
 
 
 class _Model(BaseModel):
@@ -66,9 +68,9 @@ class Mesh(_Model):
     """The base mesh: vertices with a support radius and a strength each (or one for all)."""
 
     vertices: list[Vec3] = Field(min_length=1, description="vertex positions, world units")
-    radius: Annotated[float, Field(gt=0, allow_inf_nan=False)] | list[
-        Annotated[float, Field(gt=0, allow_inf_nan=False)]
-    ] = Field(description="support radius R > 0, one number or one per vertex")
+    radius: Annotated[float, Field(ge=MIN_RADIUS, allow_inf_nan=False)] | list[
+        Annotated[float, Field(ge=MIN_RADIUS, allow_inf_nan=False)]
+    ] = Field(description="support radius R >= 1e-15, one number or one per vertex")
     strength: FiniteFloat | list[FiniteFloat] = Field(
         default=1.0, description="strength s (any sign), one number or one per vertex"
     )

@@ -40,7 +40,7 @@ def _parts(doc: dict | str, mesh: bytes | None = None) -> dict:
         ({"field.threshold": -1}, "field.threshold", 0),
         ({"field.noise.octaves": 13}, "field.noise.octaves", 12),
         ({"render.grid.resolution": 2}, "render.grid.resolution", 4),
-        ({"mesh.radius": [0.7, -1.0]}, "mesh.radius.1", 0),
+        ({"mesh.radius": [0.7, -1.0]}, "mesh.radius.1", 1e-15),
     ],
 )
 def test_a_field_out_of_range_is_named_with_its_bound(
