@@ -8,6 +8,23 @@ import numpy as np
 from isomarch.server.render.engine import Frame
 from isomarch.server.render.reference import ReferenceImage
 
+#: The minimal document of FIELD.md section 7, as the tests render it.
+MINIMAL = {
+    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
+    "field": {
+        "falloff": "soft",
+        "threshold": 0.3,
+        "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2},
+    },
+    "camera": {
+        "position": [0, 0, 4],
+        "look_at": [0, 0, 0],
+        "fov_y_deg": 40,
+        "width": 640,
+        "height": 480,
+    },
+}
+
 
 @dataclass
 class Comparison:

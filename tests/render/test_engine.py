@@ -8,23 +8,7 @@ from isomarch.server.render.engine import RenderCancelled
 from isomarch.server.render.reference import render_reference
 from isomarch.server.render.scene import Scene
 
-from .helpers import compare, scene_size
-
-MINIMAL = {
-    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
-    "field": {
-        "falloff": "soft",
-        "threshold": 0.3,
-        "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2},
-    },
-    "camera": {
-        "position": [0, 0, 4],
-        "look_at": [0, 0, 0],
-        "fov_y_deg": 40,
-        "width": 640,
-        "height": 480,
-    },
-}
+from .helpers import MINIMAL, compare, scene_size
 
 
 def make(doc: dict, **render) -> Scene:

@@ -7,21 +7,9 @@ import numpy as np
 from isomarch.server.render.exr import camera_matrices, decode_exr
 from isomarch.server.render.scene import Scene
 
-DOC = {
-    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
-    "field": {
-        "falloff": "soft",
-        "threshold": 0.3,
-        "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2},
-    },
-    "camera": {
-        "position": [0, 0, 4],
-        "look_at": [0, 0, 0],
-        "fov_y_deg": 40,
-        "width": 64,
-        "height": 48,
-    },
-}
+from .helpers import MINIMAL
+
+DOC = {**MINIMAL, "camera": {**MINIMAL["camera"], "width": 64, "height": 48}}
 
 
 def test_default_channels_only(pocl):

@@ -13,21 +13,9 @@ from isomarch.server.cli import app
 from isomarch.server.render.exr import decode_exr
 from typer.testing import CliRunner
 
-DOC = {
-    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
-    "field": {
-        "falloff": "soft",
-        "threshold": 0.3,
-        "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2},
-    },
-    "camera": {
-        "position": [0, 0, 4],
-        "look_at": [0, 0, 0],
-        "fov_y_deg": 40,
-        "width": 640,
-        "height": 480,
-    },
-}
+from .helpers import MINIMAL
+
+DOC = MINIMAL
 
 
 def write(tmp_path: Path, doc) -> Path:
