@@ -31,11 +31,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scenes_grid import cloud, scattered  # noqa: E402
-
 from isomarch.server.render.engine import Renderer  # noqa: E402
 from isomarch.server.render.reference import render_reference  # noqa: E402
 from isomarch.server.render.scene import Scene  # noqa: E402
+from scenes_grid import cloud, scattered  # noqa: E402
 
 SUB = 5  # reference on every 5th pixel: odd, so sub-camera pixel centres coincide
 
@@ -82,8 +81,11 @@ def bench_scene(
     grid_scene = with_render(doc, method="grid")
     gframe, gtotal, gprep, grender = timed(renderer, grid_scene, repeat)
     gerr = coverage_error(gframe, ref.hit)
-    print(f"  {name}: reference {ref_s:.1f}s; grid prep {gprep:.2f}s render {grender:.2f}s "
-          f"coverage error {100 * gerr:.4f}%", flush=True)
+    print(
+        f"  {name}: reference {ref_s:.1f}s; grid prep {gprep:.2f}s render {grender:.2f}s "
+        f"coverage error {100 * gerr:.4f}%",
+        flush=True,
+    )
     row = {
         "scene": name,
         "pixels": f"{w}x{h}",
@@ -107,8 +109,9 @@ def bench_scene(
         mframe, mtotal, _, mrender = timed(renderer, mscene, 1 if n > steps[0] else repeat)
         merr = coverage_error(mframe, ref.hit)
         row["march"].append({"steps": n, "total_s": mtotal, "coverage_error": merr})
-        print(f"  {name}: march steps={n} {mtotal:.2f}s coverage error {100 * merr:.4f}%",
-              flush=True)
+        print(
+            f"  {name}: march steps={n} {mtotal:.2f}s coverage error {100 * merr:.4f}%", flush=True
+        )
         if merr <= gerr:
             chosen = row["march"][-1]
             break
@@ -126,8 +129,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="320x180 images, one repetition")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--cap", type=float, default=900.0,
-                    help="stop the march sweep once a run takes longer (seconds)")
+    ap.add_argument(
+        "--cap",
+        type=float,
+        default=900.0,
+        help="stop the march sweep once a run takes longer (seconds)",
+    )
     ap.add_argument("--out", type=Path, default=Path("bench/results/grid.json"))
     args = ap.parse_args()
     w, h = (320, 180) if args.quick else (1280, 720)
@@ -142,8 +149,9 @@ def main() -> None:
     rows = []
     for name, doc in scenes:
         print(f"{name} ...", flush=True)
-        rows.append(bench_scene(renderer, name, doc, repeat, [40, 80, 160, 320, 640, 1280],
-                                args.cap))
+        rows.append(
+            bench_scene(renderer, name, doc, repeat, [40, 80, 160, 320, 640, 1280], args.cap)
+        )
     sc = Scene.model_validate(scattered())
     sframe = renderer.render(sc)
     scattered_row = {
@@ -153,30 +161,41 @@ def main() -> None:
     }
 
     print()
-    print("| scene | grid prep s | grid render s | grid total s | grid cov err | "
-          "march steps | march s | march cov err | march/grid |")
+    print(
+        "| scene | grid prep s | grid render s | grid total s | grid cov err | "
+        "march steps | march s | march cov err | march/grid |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         g, m = r["grid"], r["march_matched"]
         flag = "" if r["march_reaches_grid_error"] else " (march never reached grid's error)"
-        print(f"| {r['scene']} | {g['prep_s']:.3f} | {g['render_s']:.3f} | {g['total_s']:.3f} | "
-              f"{100 * g['coverage_error']:.4f}% | {m['steps']} | {m['total_s']:.3f} | "
-              f"{100 * m['coverage_error']:.4f}% | {r['speedup']:.2f}x{flag} |")
+        print(
+            f"| {r['scene']} | {g['prep_s']:.3f} | {g['render_s']:.3f} | {g['total_s']:.3f} | "
+            f"{100 * g['coverage_error']:.4f}% | {m['steps']} | {m['total_s']:.3f} | "
+            f"{100 * m['coverage_error']:.4f}% | {r['speedup']:.2f}x{flag} |"
+        )
     print()
     print("| scene | corners evaluated | dense corners | fraction |")
     print("|---|---|---|---|")
     for r in [*({"scene": x["scene"], **x["grid"]} for x in rows), scattered_row]:
         frac = r["corners_evaluated"] / max(r["corners_dense"], 1)
-        print(f"| {r['scene']} | {r['corners_evaluated']} | {r['corners_dense']} | "
-              f"{100 * frac:.1f}% |")
+        print(
+            f"| {r['scene']} | {r['corners_evaluated']} | {r['corners_dense']} | "
+            f"{100 * frac:.1f}% |"
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({
-        "device": renderer.device_name,
-        "date": time.strftime("%Y-%m-%d"),
-        "size": f"{w}x{h}",
-        "rows": rows,
-        "scattered": scattered_row,
-    }, indent=2))
+    args.out.write_text(
+        json.dumps(
+            {
+                "device": renderer.device_name,
+                "date": time.strftime("%Y-%m-%d"),
+                "size": f"{w}x{h}",
+                "rows": rows,
+                "scattered": scattered_row,
+            },
+            indent=2,
+        )
+    )
     print(f"\nwrote {args.out}")
 
 
