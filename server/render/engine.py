@@ -298,13 +298,36 @@ class Renderer:
             levels += 1
             crossing = frontier[cls == 2]
             if level == 0:
-                kept = crossing
+                kept = self._split_bricks(built, fargs, prep, lat, bins, crossing)
+                visited += 8 * crossing.shape[0]
+                levels += 1
                 break
             child = (crossing[:, None, :] * 2 + P.CHILDREN[None]).reshape(-1, 3)
             frontier = child[np.all(child * (span // 2) < nb, axis=1)]
             if frontier.shape[0] == 0:
                 break
         return self._corners(built, fargs, lat, bins, kept, visited, levels)
+
+    def _split_bricks(
+        self,
+        built: BuiltProgram,
+        fargs: list,
+        prep: P.FieldPrep,
+        lat: P.Lattice,
+        bins: P.Bins,
+        bricks: np.ndarray,
+    ) -> np.ndarray:
+        """The bricks of which at least one half-size octant may hold surface. A sum of per-vertex
+        bounds over a whole brick is loose (each term at its own nearest point): testing the 8
+        octants costs 8 bound sums per brick and spares the (IM_BRICK+1)^3 field evaluations of
+        bricks that only the coarse test kept (half of them for a dense inverse_square cloud)."""
+        if bricks.shape[0] == 0:
+            return bricks
+        oct_ = (bricks[:, None, :] * 2 + P.CHILDREN[None]).reshape(-1, 3)
+        cls = self._classify(
+            built, fargs, oct_, lat.brick_size / 2, bins.bin_bricks * 2, prep.noise_range
+        )
+        return bricks[(cls.reshape(-1, 8) == 2).any(axis=1)]
 
     def _front_vertex(
         self,
