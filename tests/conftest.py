@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pyopencl as cl
 import pytest
-
 from isomarch.server.render.engine import Renderer
 
 
