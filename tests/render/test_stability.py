@@ -1,0 +1,160 @@
+"""The stiff and extreme cases of the scene suite (bench/scenes/suite.py) against the reference.
+
+Each case is rendered with the default settings of both methods at 64x36 and held to its
+``Bound`` (the suite's DEFAULT_BOUND unless the case says why not): coverage disagreement,
+depth error p99 relative to the case's size, normal error p99, and wrong roots (pixels both hit
+whose depth is off by more than 1e-2 of the size; a p99 bound alone would let 1% of the pixels
+be wrong by any amount), and every hit must lie on the surface: its distance estimate |F - T| /
+|grad F| (float64, at the hit rebuilt from the T channel) below 1e-3 of the size, which needs no
+reference at all. No channel may hold a NaN or an Inf. A translated or scaled copy is held
+to the same bound as the case it copies, and its errors to twice that case's (plus one pixel of
+coverage and 1e-6 of the size in depth: the rounding of float32 coordinates in a local frame).
+
+Where a case fails because of the renderer, its test is marked xfail(strict=True) with the
+diagnosis, so a fix shows up as an XPASS to remove the mark.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+from isomarch.server.render.reference import field_gradient, field_value, render_reference
+from isomarch.server.render.scene import Scene
+
+from .helpers import compare
+
+SIZE = (64, 36)
+SUITE_PATH = Path(__file__).resolve().parents[2] / "bench" / "scenes" / "suite.py"
+#: depth errors beyond this fraction of the size are wrong roots, not inaccurate ones
+WRONG_ROOT = 1e-2
+#: the share of the pixels allowed to be wrong roots
+WRONG_ROOT_SHARE = 0.002
+#: a hit whose distance to the surface, |F - T| / |grad F|, is over this fraction of the size
+#: is not on the surface at all (ten times the depth bound; none is allowed)
+OFF_SURFACE = 1e-3
+
+
+def _load_suite():
+    name = "isomarch_bench_suite"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, SUITE_PATH)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+suite = _load_suite()
+ALL = suite.by_name(SIZE)
+CASES = {n: c for n, c in ALL.items() if c.group in ("stiff", "extreme")}
+
+GRID_KEEPS_INTERPOLANT_ROOTS = (
+    "renderer bug: im_refine_true (kernels/im_trace.cl) keeps the trilinear interpolant's root "
+    "when the true F shows no sign change within its 7-doubling search, so a spurious crossing "
+    "of the interpolant is returned as the hit instead of the traversal going on"
+)
+#: (case, method) -> why the test is expected to fail
+KNOWN = {
+    ("extreme_grazing", "grid"): GRID_KEEPS_INTERPOLANT_ROOTS
+    + ": rays that pass within a cell above the slab stop where F is about 0.99 T, up to 0.2 "
+    "of the scene size short of the surface (depth p99 0.18 of the size at 64x36, 0.13 at "
+    "160x90)",
+    ("stiff_threshold_low_soft", "grid"): GRID_KEEPS_INTERPOLANT_ROOTS
+    + ": T is 1e-6 of the maximum, so F - T at the corners just outside the support rims is "
+    "-T, a millionth of the values inside, and the interpolant crosses 0 near those corners; "
+    "6 hits off the surface, where F = 0 (outside every support), at 64x36; 29 false hits "
+    "(0.2%) at 160x90",
+    ("stiff_strengths_6_orders", "grid"): GRID_KEEPS_INTERPOLANT_ROOTS
+    + ": next to the strong vertices (F up to 2e6 T) the interpolant crosses T up to a cell "
+    "outside the surface; 4 hits off the surface where F is 0 to 0.85 T below T at 64x36, 25 "
+    "false hits (0.17%) at 160x90",
+    ("stiff_threshold_high", "grid"): "renderer limitation: the grid's cells are sized from the "
+    "support box (2.1 x 1.85 x 1.5 here), which Renderer.field_prep tightens for blinn and "
+    "inverse_square only; the lens of this case is 0.039 across, about 3 cells at resolution "
+    "160, and the interpolant misses its rim (~3% of the pixels, all misses; resolution 1280 "
+    "finds every pixel)",
+}
+
+
+@cache
+def _reference(name: str):
+    case = ALL[name]
+    return render_reference(
+        Scene.model_validate(case.doc), samples_per_unit=case.reference_samples_per_unit
+    )
+
+
+@cache
+def _measure(renderer, name: str, method: str):
+    case = ALL[name]
+    scene = Scene.model_validate(
+        {**case.doc, "render": {"method": method, "channels": ["N", "P", "T", "cost"]}}
+    )
+    frame = renderer.render(scene)
+    ref = _reference(name)
+    c = compare(frame, ref, case.scene_size())
+    a = frame.channels["A"] > 0.5
+    both = a & ref.hit
+    dz = np.abs(frame.channels["Z"][both].astype(np.float64) - ref.depth[both])
+    wrong = float(np.sum(dz > WRONG_ROOT * case.scene_size()) / a.size)
+    nonfinite = sorted(k for k, v in frame.channels.items() if not np.all(np.isfinite(v)))
+    # the hit points in float64 from the ray distance (P is float32 world: useless at 1e7)
+    d = scene.camera.ray_directions()[a]
+    p = np.asarray(scene.camera.position) + frame.channels["T"][a].astype(np.float64)[:, None] * d
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dist = np.abs(field_value(p, scene) - scene.field.threshold) / np.linalg.norm(
+            field_gradient(p, scene), axis=1
+        )
+    off = int(np.sum(~(dist <= OFF_SURFACE * case.scene_size())))
+    return c, wrong, nonfinite, float(ref.hit.mean()), off
+
+
+def _params():
+    out = []
+    for name in CASES:
+        for method in ("grid", "march"):
+            marks = []
+            if (name, method) in KNOWN:
+                marks.append(pytest.mark.xfail(strict=True, reason=KNOWN[(name, method)]))
+            out.append(pytest.param(name, method, marks=marks, id=f"{name}-{method}"))
+    return out
+
+
+@pytest.mark.parametrize("name, method", _params())
+def test_case_within_its_bound(pocl, name, method):
+    case = CASES[name]
+    bound = case.bound
+    c, wrong, nonfinite, hit, off = _measure(pocl, name, method)
+    assert hit > 0.01, "the case must show a surface at this image size"
+    assert not nonfinite, f"NaN or Inf in {nonfinite}"
+    assert off == 0, f"{off} hits off the surface by more than {OFF_SURFACE:g} of the size"
+    assert c.coverage_disagree <= bound.coverage, c
+    assert c.depth_p99 <= bound.depth_p99, c
+    assert c.normal_p99_deg is not None and c.normal_p99_deg <= bound.normal_p99_deg, c
+    assert wrong <= WRONG_ROOT_SHARE, (f"{100 * wrong:.2f}% of the pixels hit a wrong root", c)
+
+
+COPIES = [(n, c.base) for n, c in CASES.items() if c.base is not None]
+
+
+@pytest.mark.parametrize("name, base", COPIES, ids=[n for n, _ in COPIES])
+@pytest.mark.parametrize("method", ["grid", "march"])
+def test_copy_errors_within_twice_the_originals(pocl, name, base, method):
+    """A translated or scaled copy: the same bound as the original (test above, and here for a
+    base outside the stiff and extreme groups), and errors within twice the original's."""
+    assert ALL[name].bound == ALL[base].bound
+    c, wrong, nonfinite, _, off = _measure(pocl, name, method)
+    b, b_wrong, b_nonfinite, _, b_off = _measure(pocl, base, method)
+    assert not nonfinite and not b_nonfinite
+    one_pixel = 1.0 / (SIZE[0] * SIZE[1])
+    assert c.coverage_disagree <= 2 * b.coverage_disagree + one_pixel, (c, b)
+    assert c.depth_p99 <= 2 * b.depth_p99 + 1e-6, (c, b)
+    assert c.depth_max <= 2 * b.depth_max + 1e-6, (c, b)
+    assert c.normal_p99_deg <= 2 * b.normal_p99_deg + 1e-3, (c, b)
+    assert wrong <= 2 * b_wrong + one_pixel
+    assert off <= 2 * b_off
