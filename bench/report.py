@@ -137,7 +137,7 @@ def sweep(smoke: bool) -> list[list[Setting]]:
             [_grid("grid sub=4", r, 4, 8) for r in (40, 160)],
             [_grid("grid sub=4 refine=0", r, 4, 0) for r in (40, 160)],
         ]
-    res = (40, 80, 160, 320, 640)
+    res = (20, 40, 80, 160, 320, 640)
     return [
         [_march(n) for n in (40, 80, 160, 320, 640, 1280, 2560)],
         [_grid("grid sub=4", r, 4, 8) for r in res],
@@ -150,8 +150,8 @@ def sweep(smoke: bool) -> list[list[Setting]]:
 def _render_object(setting: Setting) -> dict:
     r = setting.render_doc
     if r["method"] == "march":
-        return {"method": "march", "march": r["march"], "channels": ["N"]}
-    return {**r, "channels": ["N"]}
+        return {"method": "march", "march": r["march"], "channels": ["N", "T"]}
+    return {**r, "channels": ["N", "T"]}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -167,6 +167,28 @@ def _stats(x: np.ndarray) -> dict[str, float | None]:
         "p99": float(np.percentile(x, 99)),
         "max": float(np.max(x)),
     }
+
+
+#: a hit whose distance estimate |F - T| / |grad F| exceeds this fraction of the size is off
+#: the surface: a root the method made up, not an inaccurate one
+OFF_SURFACE = 1e-3
+
+
+def off_surface(channels: dict[str, np.ndarray], scene, size: float) -> int:
+    """Hits farther from the surface than OFF_SURFACE * size, by the float64 field at the hit
+    rebuilt from the T channel (no reference needed)."""
+    from isomarch.server.render.reference import field_gradient, field_value
+
+    a = channels["A"] > 0.5
+    if not a.any():
+        return 0
+    d = scene.camera.ray_directions()[a]
+    p = np.asarray(scene.camera.position) + channels["T"][a].astype(np.float64)[:, None] * d
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dist = np.abs(field_value(p, scene) - scene.field.threshold) / np.linalg.norm(
+            field_gradient(p, scene), axis=1
+        )
+    return int(np.sum(~(dist <= OFF_SURFACE * size)))
 
 
 def errors(channels: dict[str, np.ndarray], ref, size: float) -> dict[str, Any]:
@@ -302,6 +324,7 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
                 frame, tm = timed(renderer, scene, args.repeat, not args.no_warmup)
                 row["time"] = tm
                 row["error"] = errors(frame.channels, ref, length)
+                row["error"]["off_surface_pixels"] = off_surface(frame.channels, scene, length)
             except Exception as exc:  # a crash is a finding: keep it in the report
                 row["time"] = None
                 row["crash"] = f"{type(exc).__name__}: {exc}"
@@ -316,7 +339,7 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
             log(f"  {setting.label:34s} {tm['total_s']:7.3f}s  cov {100 * e['coverage']:.3f}% "
                 f"(miss {e['miss_pixels']}, false {e['false_hit_pixels']})  depth p99 "
                 f"{_g(e['depth']['p99'])} max {_g(e['depth']['max'])}  normal p99 "
-                f"{_g(e['normal_deg']['p99'])}"
+                f"{_g(e['normal_deg']['p99'])}  off-surface {e['off_surface_pixels']}"
                 f"{'  NONFINITE ' + str(e['nonfinite']) if e['nonfinite'] else ''}"
                 f"{'  *' if e['meets_bar'] else ''}")
             t = tm["total_s"]
@@ -396,6 +419,9 @@ def summarize(case: dict[str, Any]) -> None:
             n = int(round(e["depth_over_1e-2"] * e["pixels"]))
             flags.append(f"{r['label']}: depth max {dmax:.3g} of the size (p99 "
                          f"{_g(e['depth']['p99'])}): {n} pixels off by more than 1e-2")
+        if e.get("off_surface_pixels"):
+            flags.append(f"{r['label']}: {e['off_surface_pixels']} hits off the surface "
+                         f"(|F - T| / |grad F| over {OFF_SURFACE:g} of the size)")
     sc = case["reference_self_check"]
     if sc["coverage"] > BAR_COVERAGE / 2 or sc["depth_max"] > BAR_DEPTH_P99 / 10:
         flags.append(f"the reference at h and h/2 disagree: coverage {100 * sc['coverage']:.3f}%, "
@@ -530,8 +556,9 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
             f"![{c['name']}]({c['name']}.png)",
             "",
             "| setting | s (median) | prep s | render s | coverage % | misses % | false hits % "
-            "| depth mean | depth p99 | depth max | normal p99 deg | normal max deg | bar |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| depth mean | depth p99 | depth max | normal p99 deg | normal max deg | off-surface "
+            "hits | bar |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         seen = set()
         for r in c["runs"]:
@@ -539,7 +566,7 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
                 continue
             seen.add(r["label"])
             if not r.get("time"):
-                lines.append(f"| {r['label']} | crash: {r['crash']} |" + " |" * 11)
+                lines.append(f"| {r['label']} | crash: {r['crash']} |" + " |" * 12)
                 continue
             t, e = r["time"], r["error"]
             lines.append(
@@ -547,7 +574,8 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
                 f"{t['render_s']:.3g} | {_pct(e['coverage'])} | {_pct(e['misses'])} | "
                 f"{_pct(e['false_hits'])} | {_g(e['depth']['mean'])} | {_g(e['depth']['p99'])} | "
                 f"{_g(e['depth']['max'])} | {_t(e['normal_deg']['p99'])} | "
-                f"{_t(e['normal_deg']['max'])} | {'yes' if e['meets_bar'] else ''}"
+                f"{_t(e['normal_deg']['max'])} | {e.get('off_surface_pixels', '-')} | "
+                f"{'yes' if e['meets_bar'] else ''}"
                 f"{' NON-FINITE' if e['nonfinite'] else ''} |"
             )
         if c["skipped"]:
@@ -617,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
         args.size = args.size or "48x27"
         args.repeat = args.repeat or 1
         args.no_warmup = True
-        args.cap = args.cap or 2.0
+        args.cap = args.cap or 30.0  # first runs include the JIT: no cap on a few settings
     args.size = args.size or "160x90"
     args.repeat = args.repeat or 3
     args.cap = args.cap or 8.0

@@ -48,7 +48,8 @@ def test_smoke_report_writes_png_md_json(tmp_path):
                 continue
             assert run["time"]["total_s"] > 0 and run["time"]["runs"] >= 1
             e = run["error"]
-            for key in ("coverage", "misses", "false_hits", "meets_bar", "nonfinite"):
+            for key in ("coverage", "misses", "false_hits", "meets_bar", "nonfinite",
+                        "off_surface_pixels"):
                 assert key in e, key
             assert abs(e["coverage"] - e["misses"] - e["false_hits"]) < 1e-12
             assert set(e["depth"]) == {"mean", "p99", "max"}
