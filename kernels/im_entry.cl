@@ -193,10 +193,14 @@ inline float im_march_cell(const im_field_t *fld, im_ray_t r, const float c[8], 
             }
             *cost += bisect_iters;
             float t = 0.5f * (lo + hi);
-            if (refine_iters > 0)
-                t = im_refine_true(fld, r, t, in_lo, 0.5f * (sb - sa), refine_iters,
-                                   IM_REFINE_TOL / inv_cell, cost);
-            return t;
+            if (refine_iters == 0)
+                return t;
+            t = im_refine_true(fld, r, t, in_lo, 0.5f * (sb - sa), refine_iters,
+                               IM_REFINE_TOL / inv_cell, cost);
+            if (t >= 0.0f)
+                return t;
+            /* F has no crossing near the interpolant's: a spurious one (the interpolant
+             * overshoots T next to steep values); the ray goes on */
         }
         fa = fb;
         sa = sb;

@@ -49,8 +49,8 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
  * its interpolation error, so the true root may lie on either side of t and outside the
  * substep's bracket: search outward from t, doubling the step (first step `step`, six
  * doublings cover 64 times it), towards the side the sign of F at t points to, then polish
- * the bracket by regula falsi. Keeps t if F shows no sign change nearby (a sub-cell feature of
- * the interpolant only). `before` is the sign (1 inside) of the ray before the crossing; the
+ * the bracket by regula falsi. Returns -1 if F shows no sign change nearby: the interpolant's
+ * crossing is spurious (a sub-cell overshoot of the interpolant only). `before` is the sign (1 inside) of the ray before the crossing; the
  * polish stops once the bracket is shorter than `tol` (the secant inside it is then closer). */
 inline float im_refine_true(const im_field_t *fld, im_ray_t r, float t, int before, float step,
                             int iters, float tol, int *cost)
@@ -70,7 +70,7 @@ inline float im_refine_true(const im_field_t *fld, im_ray_t r, float t, int befo
         ga = gb;
         step *= 2.0f;
     }
-    return t;
+    return -1.0f;
 }
 
 /* Bisection on the true field in [a, b], ga the value at a. Returns the bracket's midpoint. */

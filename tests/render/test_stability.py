@@ -53,26 +53,12 @@ suite = _load_suite()
 ALL = suite.by_name(SIZE)
 CASES = {n: c for n, c in ALL.items() if c.group in ("stiff", "extreme")}
 
-GRID_KEEPS_INTERPOLANT_ROOTS = (
-    "renderer bug: im_refine_true (kernels/im_trace.cl) keeps the trilinear interpolant's root "
-    "when the true F shows no sign change within its 7-doubling search, so a spurious crossing "
-    "of the interpolant is returned as the hit instead of the traversal going on"
-)
 #: (case, method) -> why the test is expected to fail
 KNOWN = {
-    ("extreme_grazing", "grid"): GRID_KEEPS_INTERPOLANT_ROOTS
-    + ": rays that pass within a cell above the slab stop where F is about 0.99 T, up to 0.2 "
-    "of the scene size short of the surface (depth p99 0.18 of the size at 64x36, 0.13 at "
-    "160x90)",
-    ("stiff_threshold_low_soft", "grid"): GRID_KEEPS_INTERPOLANT_ROOTS
-    + ": T is 1e-6 of the maximum, so F - T at the corners just outside the support rims is "
-    "-T, a millionth of the values inside, and the interpolant crosses 0 near those corners; "
-    "6 hits off the surface, where F = 0 (outside every support), at 64x36; 29 false hits "
-    "(0.2%) at 160x90",
-    ("stiff_strengths_6_orders", "grid"): GRID_KEEPS_INTERPOLANT_ROOTS
-    + ": next to the strong vertices (F up to 2e6 T) the interpolant crosses T up to a cell "
-    "outside the surface; 4 hits off the surface where F is 0 to 0.85 T below T at 64x36, 25 "
-    "false hits (0.17%) at 160x90",
+    ("stiff_strengths_6_orders", "grid"): "renderer bug: one pixel of 2,304 (64x36) ends 0.09 "
+    "of the size short of the surface next to a vertex 1e6 times stronger than its neighbours, "
+    "where F - T in float32 cannot resolve T; the other spurious crossings of the interpolant "
+    "are rejected since the true-field search must find a sign change",
     ("stiff_threshold_high", "grid"): "renderer limitation: the grid's cells are sized from the "
     "support box (2.1 x 1.85 x 1.5 here), which Renderer.field_prep tightens for blinn and "
     "inverse_square only; the lens of this case is 0.039 across, about 3 cells at resolution "
