@@ -139,7 +139,7 @@ def sweep(smoke: bool) -> list[list[Setting]]:
         ]
     res = (20, 40, 80, 160, 320, 640)
     return [
-        [_march(n) for n in (40, 80, 160, 320, 640, 1280, 2560)],
+        [_march(n) for n in (10, 20, 40, 80, 160, 320, 640, 1280, 2560)],
         [_grid("grid sub=4", r, 4, 8) for r in res],
         [_grid("grid sub=1", r, 1, 8) for r in res],
         [_grid("grid sub=4 refine=0", r, 4, 0) for r in res],
@@ -500,6 +500,17 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
         if m["warmup"]
         else f"{m['repeat']} run(s) without a warm-up (first launches include PoCL's JIT)"
     )
+    start, end = m["git"], m.get("git_end", m["git"])
+    changed = []
+    if (start["renderer_tree"], start["renderer_dirty"]) != (
+        end["renderer_tree"], end["renderer_dirty"]
+    ):
+        changed = [
+            "**The renderer changed during this run** (server/ or kernels/ at the end: "
+            f"{end['commit'][:10]}, uncommitted changes: {end['renderer_dirty']}): cases "
+            "rendered after the change used the new code.",
+            "",
+        ]
     dirty = " with uncommitted changes in server/ or kernels/" if m["git"]["renderer_dirty"] else ""
     lines = [
         "# Work-precision report",
@@ -511,6 +522,7 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
         f"{dirty}."
         f" Command: `{m['command']}` ({m['elapsed_s']:.0f} s).",
         "",
+        *changed,
         f"The bar: depth error p99 below {BAR_DEPTH_P99:g} of the case's size and coverage "
         f"disagreement below {100 * BAR_COVERAGE:g}% of the pixels. Times are the median "
         f"`total_s` of {timing}. 'vs march' is the cheapest march setting meeting the bar "
@@ -596,6 +608,8 @@ def _git() -> dict[str, Any]:
     return {
         "commit": run("git", "rev-parse", "HEAD") or "unknown",
         "renderer_dirty": bool(run("git", "status", "--porcelain", "--", "server", "kernels")),
+        # the trees of server/ and kernels/: what the renderer is, whatever else was committed
+        "renderer_tree": run("git", "rev-parse", "HEAD:server", "HEAD:kernels").replace("\n", " "),
     }
 
 
@@ -681,6 +695,7 @@ def main(argv: list[str] | None = None) -> int:
         log(f"  -> fastest meeting the bar: {s['best']} ({_t(s['best_s'])}s); march: "
             f"{s['march_best']} ({_t(s['march_best_s'])}s); speedup {_t(s['speedup'])}")
     report["meta"]["elapsed_s"] = time.perf_counter() - t_start
+    report["meta"]["git_end"] = _git()
     report["meta"]["load_average_end"] = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
     write_markdown(report, args.out / "report.md")
