@@ -68,7 +68,7 @@
 #define IM_MASK_WORDS ((IM_BRICK * IM_BRICK * IM_BRICK + 31) / 32)
 
 /* The grid's regula falsi on the true field stops once its bracket is this many cells long. */
-#define IM_REFINE_TOL 1e-2f
+#define IM_REFINE_TOL 1e-3f
 
 /* The singular floor of inverse_square: k(q) = 1 / max(q, IM_Q_FLOOR) (FIELD.md). */
 #define IM_Q_FLOOR 1e-12f

@@ -18,15 +18,20 @@ inline float im_trilerp(const float c[8], float3 u)
 }
 
 /* Illinois regula falsi on the true field inside [a, b] where ga and gb differ in sign, until
- * the bracket is shorter than tol. Keeps the bracket, so it never leaves the interval found. */
+ * the bracket is shorter than tol. Keeps the bracket, so it never leaves the interval found.
+ * Safeguarded: a step that did not halve the bracket is followed by a bisection, so a field
+ * that climbs steeply at one end of the bracket (a support rim next to a strong vertex), where
+ * regula falsi crawls, still converges at least at half the rate of bisection. */
 inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, float ga, float gb,
                          int iters, float tol, int *cost)
 {
     int side = 0;
+    int bisect = 0;
     for (int k = 0; k < iters; ++k) {
+        float width = b - a;
         float denom = gb - ga;
         float c = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);
-        if (!(c > a && c < b)) c = 0.5f * (a + b); /* guards NaN and a degenerate secant */
+        if (bisect || !(c > a && c < b)) c = 0.5f * (a + b); /* also guards NaN */
         float gc = im_g(fld, r, c);
         ++*cost;
         if ((gc > 0.0f) == (gb > 0.0f)) {
@@ -39,6 +44,7 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
             side = 1;
         }
         if (b - a <= tol) break;
+        bisect = b - a > 0.5f * width;
     }
     float denom = gb - ga;
     float c = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);

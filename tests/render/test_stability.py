@@ -55,13 +55,6 @@ CASES = {n: c for n, c in ALL.items() if c.group in ("stiff", "extreme")}
 
 #: (case, method) -> why the test is expected to fail
 KNOWN = {
-    ("stiff_strengths_6_orders", "grid"): "renderer bug: im_illinois (kernels/im_trace.cl) "
-    "returns its secant point when refine_iters (8) run out before the bracket reaches "
-    "IM_REFINE_TOL; at pixel (39, 20) of 64x36 the ray meets the s = 1e3 vertex's surface at "
-    "q = 0.992 of its support, where F - T climbs from -0.04 T to +67 T within 0.01, Illinois "
-    "has not converged after 8 steps and the hit lands 9e-4 short in t, where F = 0.96 T "
-    "(distance estimate 1.6e-3 of the size); refine_iters 12 lands on the root (t 3.317719, "
-    "reference 3.317718)",
     ("stiff_threshold_high", "grid"): "renderer limitation: the grid's cells are sized from the "
     "support box (2.1 x 1.85 x 1.5 here), which Renderer.field_prep tightens for blinn and "
     "inverse_square only; the lens of this case is 0.039 across, about 3 cells at resolution "
