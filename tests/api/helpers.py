@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 from isomarch.server.settings import Settings
 
+from ..render.helpers import MINIMAL
+
 #: Limits small enough that any accepted scene renders in milliseconds on PoCL.
 TEST_LIMITS: dict[str, Any] = {
     "max_pixels": 64 * 48,
@@ -21,22 +23,10 @@ TEST_LIMITS: dict[str, Any] = {
 
 #: FIELD.md's minimal document at 32x24 and a coarse grid.
 SCENE: dict[str, Any] = {
-    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
-    "field": {
-        "falloff": "soft",
-        "threshold": 0.3,
-        "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2},
-    },
-    "camera": {
-        "position": [0, 0, 4],
-        "look_at": [0, 0, 0],
-        "fov_y_deg": 40,
-        "width": 32,
-        "height": 24,
-    },
+    **MINIMAL,
+    "camera": {**MINIMAL["camera"], "width": 32, "height": 24},
     "render": {"grid": {"resolution": 24}},
 }
-
 
 def scene(**changes: Any) -> dict[str, Any]:
     """A copy of SCENE with dotted-path changes: scene(**{"camera.width": 16})."""
