@@ -30,7 +30,10 @@ def load_vertices(data: bytes, file_type: str, *, max_vertices: int | None = Non
     if ft not in MESH_TYPES:
         raise MeshError(f"mesh file type must be one of {', '.join(MESH_TYPES)}, not {ft!r}")
     try:
-        loaded = trimesh.load(io.BytesIO(data), file_type=ft, process=False, force=None)
+        # OBJ: maintain_order keeps vertices no face references (faces are ignored, FIELD.md),
+        # skip_materials never follows an mtllib reference
+        extra = {"maintain_order": True, "skip_materials": True} if ft == "obj" else {}
+        loaded = trimesh.load(io.BytesIO(data), file_type=ft, process=False, **extra)
     except Exception as exc:  # trimesh raises many types for malformed input
         raise MeshError(f"could not parse the {ft.upper()} file: {type(exc).__name__}") from None
     if isinstance(loaded, trimesh.Scene):

@@ -123,3 +123,12 @@ def test_installed_entry_point(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert out.stat().st_size > 0
+
+
+def test_obj_vertices_no_face_uses_are_kept(tmp_path):
+    """Faces are ignored (FIELD.md): a vertex that no face references still counts."""
+    from isomarch.server.render.mesh import load_vertices
+
+    data = b"mtllib missing.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 5 5 5\nf 1 2 3\n"
+    v = load_vertices(data, "obj")
+    assert v.shape == (4, 3) and v[3].tolist() == [5.0, 5.0, 5.0]
