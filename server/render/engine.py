@@ -236,13 +236,21 @@ class Renderer:
             box_hi=hi - lo,
         )
 
-    def field_prep(self, scene: Scene) -> tuple[P.FieldPrep, KernelSpec, BuiltProgram]:
-        spec = KernelSpec.for_scene(scene)
-        built = self.programs.get(spec)
+    def field_prep(self, scene: Scene, spec: KernelSpec, built: BuiltProgram) -> P.FieldPrep:
+        """Stage 1: the local frame and the bound on the surface (tightened on the device for
+        the infinite-support falloffs)."""
         prep = P.prepare_field(scene)
         if not prep.empty and not scene.field.falloff.compact:
             prep = self._tighten(scene, spec, built, prep)
-        return prep, spec, built
+        return prep
+
+    def _grid_inputs(
+        self, scene: Scene, spec: KernelSpec, prep: P.FieldPrep
+    ) -> tuple[P.Lattice, P.Bins, list]:
+        """The lattice, the vertex bins on it, and the field's kernel arguments (uploaded)."""
+        lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
+        bins = P.build_bins(prep, lat)
+        return lat, bins, self._field_args(scene, spec, prep, bins)
 
     # ---------------------------------------------------------------- stages 2-3: the grid
     def _front(
@@ -432,12 +440,12 @@ class Renderer:
             scene = scene.model_copy(
                 update={"render": scene.render.model_copy(update={"method": "grid"})}
             )
-            prep, spec, built = self.field_prep(scene)
+            spec = KernelSpec.for_scene(scene)
+            built = self.programs.get(spec)
+            prep = self.field_prep(scene, spec, built)
             if prep.empty:
                 return prep, None
-            lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
-            bins = P.build_bins(prep, lat)
-            fargs = self._field_args(scene, spec, prep, bins)
+            lat, bins, fargs = self._grid_inputs(scene, spec, prep)
             grid = self._front(scene, spec, built, fargs, prep, lat, bins, cancel)
             self.queue.finish()
             return prep, grid
@@ -492,7 +500,7 @@ class Renderer:
         stats["kernel_spec"] = ",".join(spec.defines())
         t = time.perf_counter()
         stats["build_s"] = t - t_start
-        prep, _, _ = self.field_prep(scene)
+        prep = self.field_prep(scene, spec, built)
         cam = scene.camera
         w, h = cam.width, cam.height
         if prep.empty:
@@ -506,9 +514,7 @@ class Renderer:
             stats["total_s"] = time.perf_counter() - t_start
             return Frame(cam, _blank_channels(scene), stats)
 
-        lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
-        bins = P.build_bins(prep, lat)
-        fargs = self._field_args(scene, spec, prep, bins)
+        lat, bins, fargs = self._grid_inputs(scene, spec, prep)
         self.queue.finish()
         stats["field_s"] = time.perf_counter() - t
         stats["bin_entries"] = bins.entries
