@@ -13,9 +13,10 @@ sees settings (it takes explicit arguments).
 from __future__ import annotations
 
 import json
+import os
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic.fields import FieldInfo
@@ -140,6 +141,42 @@ class Settings(BaseSettings):
         description="size of the scene document: a JSON body, or the scene part of a multipart",
     )
 
+    # -- jobs (animations)
+    data_dir: Path = Field(
+        default_factory=lambda: Path(
+            os.environ.get("XDG_DATA_HOME") or Path.home() / ".local/share"
+        ) / "isomarch",
+        description="the job store (jobs.sqlite3) and, in embedded mode, the frames",
+    )
+    jobs_mode: Literal["embedded", "farm"] = Field(
+        default="embedded",
+        description="embedded: in-process workers, one per device; farm: RQ on redis_url, "
+        "frames rendered by 'isomarch-server worker' processes",
+    )
+    redis_url: str | None = Field(
+        default=None, description="Redis of the farm (farm mode), e.g. redis://host:6379/0"
+    )
+    storage_root: Path | None = Field(
+        default=None,
+        description="where frames are written (shared by every worker in farm mode); "
+        "default: <data_dir>/frames",
+    )
+    max_job_frames: Annotated[int, Field(ge=1, le=100_000)] = Field(
+        default=10_000, description="frames one job may hold"
+    )
+    frame_max_failures: Annotated[int, Field(ge=1, le=100)] = Field(
+        default=3, description="failed tries (errors, lost workers) before a frame is failed"
+    )
+    frame_lease_s: PositiveSeconds = Field(
+        default=15.0,
+        description="farm mode: a running frame whose worker has not renewed its lease for this "
+        "long is rendered again elsewhere",
+    )
+
+    @property
+    def frames_root(self) -> Path:
+        return self.storage_root if self.storage_root is not None else self.data_dir / "frames"
+
     @field_validator("devices", mode="before")
     @classmethod
     def _split_devices(cls, v: Any) -> Any:
@@ -165,6 +202,8 @@ class Settings(BaseSettings):
     def _limits_consistent(self) -> Settings:
         if self.max_scene_bytes > self.max_body_bytes:
             raise ValueError("max_scene_bytes must not exceed max_body_bytes")
+        if self.jobs_mode == "farm" and not self.redis_url:
+            raise ValueError("jobs_mode 'farm' needs redis_url (ISOMARCH_REDIS_URL)")
         return self
 
     @classmethod
