@@ -38,6 +38,8 @@ from .scene import Camera, Channel, Falloff, Scene
 FLT_MAX = float(np.finfo(np.float32).max)
 #: cells along the longest axis of the coarse lattice that tightens infinite-support bounds
 TIGHTEN_RESOLUTION = 24
+#: at most this many tightening passes (each one classify launch of 24^3 boxes)
+TIGHTEN_PASSES = 2
 #: pixels per render launch; the cancel hook is polled between launches
 BAND_PIXELS = 1 << 16
 
@@ -214,8 +216,7 @@ class Renderer:
     def _tighten(
         self, scene: Scene, spec: KernelSpec, built: BuiltProgram, prep: P.FieldPrep
     ) -> P.FieldPrep:
-        """Shrinks the analytic bound of an infinite-support field to the coarse boxes whose
-        conservative bound on F reaches T."""
+        """Shrinks the bound to the coarse boxes whose conservative bound on F reaches T."""
         lat = P.make_lattice(prep.box_hi, TIGHTEN_RESOLUTION, 1)
         bins = P.build_bins(prep, lat)
         fargs = self._field_args(scene, spec, prep, bins)
@@ -237,11 +238,21 @@ class Renderer:
         )
 
     def field_prep(self, scene: Scene, spec: KernelSpec, built: BuiltProgram) -> P.FieldPrep:
-        """Stage 1: the local frame and the bound on the surface (tightened on the device for
-        the infinite-support falloffs)."""
+        """Stage 1: the local frame and the bound on the surface, tightened on the device.
+
+        The analytic box bounds the supports, not the surface: an infinite falloff's cut
+        support, or a threshold near the field's maximum whose surface is a small lens in a
+        large support, leave most of it empty, and the grid's cells (sized from the box) would
+        be too coarse for the surface. A second pass runs when the first shrank the box a lot,
+        since its coarse boxes were then large against what is left."""
         prep = P.prepare_field(scene)
-        if not prep.empty and not scene.field.falloff.compact:
+        for _ in range(TIGHTEN_PASSES):
+            if prep.empty:
+                break
+            before = float(np.max(prep.box_hi))
             prep = self._tighten(scene, spec, built, prep)
+            if prep.empty or float(np.max(prep.box_hi)) > 0.5 * before:
+                break
         return prep
 
     def _grid_inputs(

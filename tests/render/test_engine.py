@@ -161,12 +161,12 @@ def test_weak_vertices_surface_between_them_is_found(pocl):
 
     assert np.all(field_value(np.array([[-0.15, 0, 0], [0.15, 0, 0]]), scene) < 0.9)
     assert field_value(np.array([[0.0, 0, 0]]), scene)[0] > 0.9
-    # the lens is ~0.1 across: at resolution 32 (cells of 0.07) it is a sub-cell feature, so
-    # only the front is checked there: it must keep the brick at the lens's centre
+    # The lens is ~0.1 across, in supports 2.3 wide: the tightened box must shrink to the
+    # lens, so that even resolution 32 gives cells small against it.
     prep, grid = pocl.prepare_grid(make(doc, grid={"resolution": 32}))
-    centre = np.floor((np.zeros(3) - prep.origin) / grid.lattice.brick_size).astype(int)
-    assert grid.table[centre[2], centre[1], centre[0]] >= 0
-    for res in (160, 640):
+    assert grid is not None and grid.kept.shape[0] > 0
+    assert float(np.max(prep.box_hi)) < 0.5, prep.box_hi
+    for res in (32, 160, 640):
         s = make(doc, grid={"resolution": res})
         f = pocl.render(s)
         ref = render_reference(s)

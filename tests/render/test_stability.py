@@ -53,14 +53,9 @@ suite = _load_suite()
 ALL = suite.by_name(SIZE)
 CASES = {n: c for n, c in ALL.items() if c.group in ("stiff", "extreme")}
 
-#: (case, method) -> why the test is expected to fail
-KNOWN = {
-    ("stiff_threshold_high", "grid"): "renderer limitation: the grid's cells are sized from the "
-    "support box (2.1 x 1.85 x 1.5 here), which Renderer.field_prep tightens for blinn and "
-    "inverse_square only; the lens of this case is 0.039 across, about 3 cells at resolution "
-    "160, and the interpolant misses its rim (~3% of the pixels, all misses; resolution 1280 "
-    "finds every pixel)",
-}
+#: (case, method) -> why the test is expected to fail (none left: add one with its reason
+#: rather than loosening a bound)
+KNOWN: dict[tuple[str, str], str] = {}
 
 
 @cache
