@@ -114,7 +114,12 @@ def render_command(
     except (ValueError, RuntimeError) as exc:
         raise _fail(str(exc)) from None
     t_ctx = time.perf_counter() - t
-    frame = renderer.render(scene)
+    from .render.prep import UnrenderableScene
+
+    try:
+        frame = renderer.render(scene)
+    except UnrenderableScene as exc:
+        raise _fail(f"cannot render {scene_file}: {exc}") from None
     t = time.perf_counter()
     data = frame.to_exr(compression=compression)
     t_exr = time.perf_counter() - t

@@ -20,6 +20,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from ..render.prep import UnrenderableScene
 from .schemas import Error, ErrorCode, FieldError
 
 log = logging.getLogger("isomarch.server.api")
@@ -150,6 +151,13 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
         return error_response(request, exc)
+
+    @app.exception_handler(UnrenderableScene)
+    async def _unrenderable(request: Request, exc: UnrenderableScene) -> JSONResponse:
+        return error_response(
+            request,
+            ApiError(422, "limit_exceeded", str(exc), field=exc.field, limit=exc.limit),
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _request_validation(request: Request, exc: RequestValidationError) -> JSONResponse:

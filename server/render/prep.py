@@ -16,12 +16,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scene import Falloff, Scene
+from .scene import Falloff, Noise, Scene
 
 #: Vertex-bin entries allowed before bins are made coarser (24 bytes each on the device).
 MAX_BIN_ENTRIES = 24_000_000
 #: Bins allowed (4 bytes each for the offsets).
 MAX_BINS = 4_000_000
+
+
+#: noise lattice cells of the finest octave across the box the kernels work in. The kernels
+#: evaluate noise at float32 local coordinates; past 2^22 cells a float32 step is a quarter of a
+#: noise cell and the pattern they draw is no longer the one FIELD.md defines.
+NOISE_CELLS_LIMIT = float(1 << 22)
+
+
+class UnrenderableScene(ValueError):
+    """A valid scene the renderer cannot draw correctly: refused, never drawn wrong.
+
+    ``field`` is the document field to change and ``limit`` the bound it went past."""
+
+    def __init__(self, field: str, message: str, limit: float) -> None:
+        super().__init__(message)
+        self.field = field
+        self.limit = limit
 
 
 @dataclass
@@ -104,6 +121,8 @@ def prepare_field(scene: Scene) -> FieldPrep:
         whi = (pos[in_box] + reach[in_box, None]).max(axis=0)
         origin = wlo
         lo, hi = np.zeros(3), whi - wlo
+        if fld.noise is not None:
+            _check_noise_resolution(fld.noise, float(np.max(hi)))
     return FieldPrep(
         origin=origin,
         pos=pos - origin,
@@ -117,6 +136,21 @@ def prepare_field(scene: Scene) -> FieldPrep:
         empty=empty,
         seeds=pos[can_inside] - origin,
     )
+
+
+def _check_noise_resolution(noise: Noise, extent: float) -> None:
+    finest = noise.frequency * noise.lacunarity ** (noise.octaves - 1)
+    cells = extent * finest
+    if cells > NOISE_CELLS_LIMIT:
+        raise UnrenderableScene(
+            "field.noise.frequency",
+            f"field.noise: the finest octave (frequency {noise.frequency:g} x lacunarity "
+            f"{noise.lacunarity:g}^{noise.octaves - 1} = {finest:.4g} per unit) puts "
+            f"{cells:.4g} noise cells across the surface's bounding box ({extent:.4g} units), "
+            f"over the limit of {NOISE_CELLS_LIMIT:.0f} that float32 kernels resolve; lower "
+            "field.noise.frequency, octaves or lacunarity",
+            NOISE_CELLS_LIMIT,
+        )
 
 
 @dataclass

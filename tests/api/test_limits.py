@@ -109,6 +109,21 @@ def test_march_steps_over_the_limit(client: TestClient) -> None:
     assert body["limit"] == TEST_LIMITS["max_march_steps"]
 
 
+@pytest.mark.parametrize("path", ["/v1/render", "/v1/render/check"])
+def test_noise_finer_than_float32_resolves_is_refused(client: TestClient, path: str) -> None:
+    """Noise cells smaller than a float32 step of the kernels' local frame cannot be drawn
+    as FIELD.md defines them: a 422 naming the field, never a wrong image."""
+    noise = {"amplitude": 0.2, "frequency": 1000.0, "octaves": 12, "lacunarity": 4.0}
+    body = _error(client.post(path, json=scene(**{"field.noise": noise})), 422,
+                  "limit_exceeded", "field.noise.frequency")
+    assert body["limit"] == 4194304
+    assert "noise cells" in body["message"]
+    # the same noise at a frequency the kernels resolve renders
+    noise["octaves"] = 3
+    ok = client.post(path, json=scene(**{"field.noise": noise}))
+    assert ok.status_code == 200, ok.text
+
+
 def test_json_body_over_the_scene_limit(client: TestClient) -> None:
     big = json.dumps(scene()) + " " * TEST_LIMITS["max_scene_bytes"]
     body = _error(

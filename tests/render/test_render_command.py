@@ -80,6 +80,12 @@ def test_mesh_file_replaces_vertices(tmp_path):
         (DOC, ["--width", "0"], "camera.width"),
         ({**DOC, "mesh": {**DOC["mesh"], "radius": [1, 2, 3]}}, [], "mesh"),
         (DOC, ["--method", "magic"], "render.method"),
+        (
+            {**DOC, "field": {**DOC["field"], "noise": {
+                "amplitude": 0.2, "frequency": 1e3, "octaves": 12, "lacunarity": 4}}},
+            [],
+            "field.noise: the finest octave",
+        ),
     ],
 )
 def test_bad_input_names_the_field(tmp_path, doc, args, message):
