@@ -58,8 +58,9 @@ def test_the_vertex_limit_is_checked_before_reading(fmt: str) -> None:
         b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float16 x\nend_header\n",
         b"ply\nformat ascii 1.0\nelement vertex -1\nproperty float x\nend_header\n",
         b"ply\nformat ascii 1.0\nproperty float x\nend_header\n",
-        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
-        b"property float z\nproperty list uchar int n\nend_header\n0 0 0 0\n",
+        b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+        b"property float z\nend_header\n0 0 0\n",
+        b"v 1 2\nv 1 2 3\n",
         b"ply\nformat binary_little_endian 1.0\nelement face 1\nproperty list uchar int i\n"
         b"element vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
         b"\xff",
