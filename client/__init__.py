@@ -1,1 +1,1 @@
-"""The thin CLI client (HTTP only; never imports server/ or pyopencl). Not written yet."""
+"""The thin CLI client ``isomarch`` (HTTP only; never imports server/ or pyopencl)."""
