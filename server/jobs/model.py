@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import copy
 import json
+import math
+import typing
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -51,15 +53,34 @@ def _pointer_parts(pointer: str) -> list[str]:
     return [p.replace("~1", "/").replace("~0", "~") for p in pointer[1:].split("/")]
 
 
-def _lerp(a: Json, b: Json, t: float, where: str) -> Json:
+def _integer_field(parts: list[str]) -> bool:
+    """Whether the scene member at ``parts`` is an integer (camera.width, noise.octaves...),
+    from the scene model's field types; False for anything else, unknown members included."""
+    model: Any = Scene
+    for i, part in enumerate(parts):
+        info = model.model_fields.get(part) if isinstance(model, type) else None
+        if info is None:
+            return False
+        options = typing.get_args(info.annotation) or (info.annotation,)
+        if i == len(parts) - 1:
+            return int in options and float not in options
+        nested = [t for t in options if isinstance(t, type) and issubclass(t, BaseModel)]
+        if not nested:
+            return False  # inside a list or tuple: every such member of a scene is a float
+        model = nested[0]
+    return False
+
+
+def _lerp(a: Json, b: Json, t: float, where: str, integer: bool = False) -> Json:
     if isinstance(a, bool) or isinstance(b, bool):
         raise ValueError(f"{where}: 'from' and 'to' must be numbers or arrays of numbers")
     if isinstance(a, (int, float)) and isinstance(b, (int, float)):
         v = a + (b - a) * t
-        # an integer track (camera.width, octaves) stays an integer
-        return round(v) if isinstance(a, int) and isinstance(b, int) else float(v)
+        # An integer member (camera.width, octaves) gets integers, rounded half up; any other
+        # gets floats, whether its ends were written 1 or 1.0 (JSON does not tell them apart).
+        return math.floor(v + 0.5) if integer else float(v)
     if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        return [_lerp(x, y, t, where) for x, y in zip(a, b)]
+        return [_lerp(x, y, t, where, integer) for x, y in zip(a, b)]
     raise ValueError(f"{where}: 'from' and 'to' must have the same shape")
 
 
@@ -85,7 +106,7 @@ class Track(_Model):
     def patch(self, t: float) -> dict[str, Json]:
         """The merge patch that sets ``path`` to its value at ``t`` in [0, 1]."""
         parts = _pointer_parts(self.path)
-        value: Json = _lerp(self.from_, self.to, t, self.path)
+        value: Json = _lerp(self.from_, self.to, t, self.path, _integer_field(parts))
         for key in reversed(parts):
             value = {key: value}
         return value

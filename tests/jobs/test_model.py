@@ -1,0 +1,171 @@
+"""The job document: RFC 7396 merge patches, animate tracks, and per-frame validation."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+from isomarch.server.jobs.model import FrameInvalid, JobDocument, frame_scenes, merge_patch
+from pydantic import ValidationError
+
+from .conftest import scene
+
+# RFC 7396, appendix A: (target, patch, result)
+RFC7396_EXAMPLES = [
+    ({"a": "b"}, {"a": "c"}, {"a": "c"}),
+    ({"a": "b"}, {"b": "c"}, {"a": "b", "b": "c"}),
+    ({"a": "b"}, {"a": None}, {}),
+    ({"a": "b", "b": "c"}, {"a": None}, {"b": "c"}),
+    ({"a": ["b"]}, {"a": "c"}, {"a": "c"}),
+    ({"a": "c"}, {"a": ["b"]}, {"a": ["b"]}),
+    ({"a": {"b": "c"}}, {"a": {"b": "d", "c": None}}, {"a": {"b": "d"}}),
+    ({"a": [{"b": "c"}]}, {"a": [1]}, {"a": [1]}),
+    (["a", "b"], ["c", "d"], ["c", "d"]),
+    ({"a": "b"}, ["c"], ["c"]),
+    ({"a": "foo"}, None, None),
+    ({"a": "foo"}, "bar", "bar"),
+    ({"e": None}, {"a": 1}, {"e": None, "a": 1}),
+    ([1, 2], {"a": "b", "c": None}, {"a": "b"}),
+    ({}, {"a": {"bb": {"ccc": None}}}, {"a": {"bb": {}}}),
+]
+
+
+@pytest.mark.parametrize(("target", "patch", "result"), RFC7396_EXAMPLES)
+def test_merge_patch_follows_rfc7396_appendix_a(target, patch, result) -> None:
+    before = (copy.deepcopy(target), copy.deepcopy(patch))
+    assert merge_patch(target, patch) == result
+    assert (target, patch) == before  # neither argument is modified
+
+
+def test_merge_patch_result_shares_nothing_with_its_inputs() -> None:
+    target = {"a": {"b": [1, 2]}}
+    patch = {"c": {"d": [3]}}
+    out = merge_patch(target, patch)
+    out["a"]["b"].append(9)
+    out["c"]["d"].append(9)
+    assert target == {"a": {"b": [1, 2]}} and patch == {"c": {"d": [3]}}
+
+
+def _job(**fields) -> JobDocument:
+    return JobDocument.model_validate({"scene": scene(), **fields})
+
+
+def test_a_float_track_moves_linearly_whatever_the_json_number_type() -> None:
+    # [-1, 0, 4] is how JavaScript writes [-1.0, 0.0, 4.0]: a camera position is a float
+    # member, so it must not be rounded to integers
+    doc = _job(
+        animate={
+            "count": 5,
+            "tracks": [{"path": "/camera/position", "from": [-1, 0, 4], "to": [1, 0, 2]}],
+        }
+    )
+    got = [d["camera"]["position"] for d in doc.frame_documents()]
+    assert got == [[-1 + 0.5 * k, 0.0, 4 - 0.5 * k] for k in range(5)]
+    assert all(isinstance(v, float) for p in got for v in p)
+
+
+def test_a_scalar_float_track_with_integer_ends_keeps_fractions() -> None:
+    track = {"path": "/camera/fov_y_deg", "from": 30, "to": 31}
+    doc = _job(animate={"count": 3, "tracks": [track]})
+    assert [d["camera"]["fov_y_deg"] for d in doc.frame_documents()] == [30.0, 30.5, 31.0]
+
+
+def test_an_integer_member_gets_integers_rounded_half_up() -> None:
+    doc = _job(
+        animate={
+            "count": 4,
+            "tracks": [
+                {"path": "/camera/width", "from": 32, "to": 35},
+                {"path": "/field/noise/octaves", "from": 1.0, "to": 2.0},
+            ],
+        }
+    )
+    docs = doc.frame_documents()
+    widths = [d["camera"]["width"] for d in docs]
+    octaves = [d["field"]["noise"]["octaves"] for d in docs]
+    assert widths == [32, 33, 34, 35] and all(type(w) is int for w in widths)
+    # 1, 1.333, 1.667, 2 -> half up
+    assert octaves == [1, 1, 2, 2] and all(type(o) is int for o in octaves)
+    # and every frame validates strictly (an int member would refuse 33.0)
+    assert [s.camera.width for s in frame_scenes(doc)] == widths
+
+
+def test_one_frame_animation_takes_the_from_value() -> None:
+    track = {"path": "/field/threshold", "from": 0.2, "to": 0.9}
+    doc = _job(animate={"count": 1, "tracks": [track]})
+    assert [d["field"]["threshold"] for d in doc.frame_documents()] == [0.2]
+
+
+def test_tracks_reject_mismatched_shapes_and_bad_pointers() -> None:
+    for track in (
+        {"path": "/camera/position", "from": [0, 0, 1], "to": [0, 1]},
+        {"path": "/camera/position", "from": [0, 0, 1], "to": 3},
+        {"path": "/field/threshold", "from": True, "to": 1},
+        {"path": "camera/position", "from": 1, "to": 2},
+        {"path": "/", "from": 1, "to": 2},
+    ):
+        with pytest.raises(ValidationError):
+            _job(animate={"count": 2, "tracks": [track]})
+
+
+def test_frames_and_animate_together_hand_written_patch_wins() -> None:
+    doc = _job(
+        animate={
+            "count": 3,
+            "tracks": [
+                {"path": "/field/threshold", "from": 0.2, "to": 0.4},
+                {"path": "/field/noise/offset", "from": [0, 0, 0], "to": [2, 0, 0]},
+            ],
+        },
+        frames=[{}, {"field": {"threshold": 0.9}}, {"field": {"noise": None}}],
+    )
+    docs = doc.frame_documents()
+    assert [d["field"]["threshold"] for d in docs] == [0.2, 0.9, 0.4]
+    assert docs[0]["field"]["noise"]["offset"] == [0.0, 0.0, 0.0]
+    assert docs[1]["field"]["noise"]["offset"] == [1.0, 0.0, 0.0]
+    assert "noise" not in docs[2]["field"]  # a null in the frame's patch deletes the member
+    assert docs[1]["field"]["noise"]["amplitude"] == 0.2  # the rest of the scene is kept
+
+
+def test_frames_only_each_patch_merges_onto_the_scene() -> None:
+    doc = _job(frames=[{}, {"camera": {"width": 40}}, {"render": {"grid": {"resolution": 20}}}])
+    docs = doc.frame_documents()
+    assert docs[0] == scene()
+    assert docs[1]["camera"] == {**scene()["camera"], "width": 40}
+    assert docs[2]["render"]["grid"] == {"resolution": 20}
+    assert doc.frame_count == 3 and len(doc.patches()) == 3
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {},  # neither frames nor animate
+        {"frames": []},
+        {"frames": [{}, {}], "animate": {"count": 3}},  # counts disagree
+        {"frames": [{}], "priority": 101},
+        {"frames": [{}], "nope": 1},
+    ],
+)
+def test_bad_documents_are_refused(fields) -> None:
+    with pytest.raises(ValidationError):
+        _job(**fields)
+
+
+def test_frame_scenes_names_the_first_bad_frame() -> None:
+    doc = _job(frames=[{}, {}, {"camera": {"width": 0}}, {"camera": {"fov_y_deg": 500}}])
+    with pytest.raises(FrameInvalid) as info:
+        frame_scenes(doc)
+    assert info.value.frame == 2
+    assert "frame 2" in str(info.value) and "camera.width" in str(info.value)
+
+
+def test_frame_scenes_validates_strictly_like_the_render_endpoint() -> None:
+    doc = _job(frames=[{}, {"camera": {"height": 24.5}}])
+    with pytest.raises(FrameInvalid) as info:
+        frame_scenes(doc)
+    assert info.value.frame == 1
+
+
+def test_frame_scenes_gives_every_frame_in_order() -> None:
+    doc = _job(animate={"count": 4, "tracks": [{"path": "/camera/height", "from": 24, "to": 30}]})
+    assert [s.camera.height for s in frame_scenes(doc)] == [24, 26, 28, 30]
