@@ -15,8 +15,13 @@ from isomarch.server.jobs.states import (
     job_state,
 )
 
-Q, R, D, F, C = (FrameState.queued, FrameState.running, FrameState.done, FrameState.failed,
-                 FrameState.canceled)
+Q, R, D, F, C = (
+    FrameState.queued,
+    FrameState.running,
+    FrameState.done,
+    FrameState.failed,
+    FrameState.canceled,
+)
 
 #: (state, event) -> state after, for a frame with no failures and no cancel asked; a pair
 #: missing from the table is illegal. Written from the diagram of states.py's docstring.
