@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import atexit
 import copy
+import shutil
+import tempfile
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -47,9 +51,24 @@ _DELETE = object()
 DELETE = _DELETE
 
 
+_scratch: list[Path] = []
+
+
+def scratch_data_dir() -> Path:
+    """A new empty data directory (job store, frames) under one temporary directory per test
+    process, removed at exit: an app built for a test never writes under the user's home, and
+    never sees another app's jobs."""
+    if not _scratch:
+        _scratch.append(Path(tempfile.mkdtemp(prefix="isomarch-test-data-")))
+        atexit.register(shutil.rmtree, _scratch[0], True)
+    return Path(tempfile.mkdtemp(dir=_scratch[0]))
+
+
 def api_settings(**overrides: Any) -> Settings:
-    """Settings with TEST_LIMITS, no warm-up render, and ``overrides``."""
-    values: dict[str, Any] = {"warmup": False, "render_timeout_s": 30.0, **TEST_LIMITS}
+    """Settings with TEST_LIMITS, no warm-up render, a scratch data_dir, and ``overrides``."""
+    values: dict[str, Any] = {
+        "warmup": False, "render_timeout_s": 30.0, "data_dir": scratch_data_dir(), **TEST_LIMITS,
+    }
     values.update(overrides)
     return Settings(**values)
 
