@@ -329,6 +329,700 @@ paths:
                 $ref: '#/components/schemas/Error'
       security:
       - bearerAuth: []
+  /v1/jobs:
+    post:
+      tags:
+      - jobs
+      summary: 'Submit an animation: a scene and one patch of it per frame'
+      operationId: submitJob
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: Idempotency-Key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            minLength: 1
+            maxLength: 200
+            pattern: ^[\x21-\x7e]+$
+          - type: 'null'
+          description: 'a client-chosen key (printable ASCII, at most 200 characters): a resubmission
+            with the same key and document gets the same job (200), never a second one'
+          title: Idempotency-Key
+        description: 'a client-chosen key (printable ASCII, at most 200 characters): a resubmission with
+          the same key and document gets the same job (200), never a second one'
+      responses:
+        '201':
+          description: The job, queued.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+          headers:
+            Location:
+              description: the job's URL, /v1/jobs/{job_id}
+              schema:
+                type: string
+        '200':
+          description: 'The Idempotency-Key was seen before with the same document: the job it made, unchanged
+            (nothing new is queued).'
+          headers:
+            Location:
+              description: the job's URL, /v1/jobs/{job_id}
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '400':
+          description: The body cannot be read (bad Content-Length).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '409':
+          description: 'The Idempotency-Key was used before with another document (field: Idempotency-Key).
+            A key names one submission; use a new key for a new job.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '413':
+          description: The job document is larger than max_body_bytes (limit and setting say so).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '415':
+          description: The Content-Type is not application/json.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: 'The document is invalid, or one frame''s scene is invalid or over a render limit.
+            For a frame, field is ''frames.<k>.<field of the scene>'' (e.g. frames.17.camera.width) and
+            the message starts with ''frame <k>: ''; more frames than max_job_frames is refused with that
+            limit and setting.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+      requestBody:
+        required: true
+        description: 'The job document: a scene (the Scene document of POST /v1/render), and ''frames''
+          (one JSON merge patch of the scene per frame, RFC 7396) and/or ''animate'' (count frames whose
+          values move linearly along tracks). Every frame''s scene is validated, and checked against the
+          render limits, before the job is accepted.'
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/JobDocument'
+            examples:
+              turntable:
+                summary: three frames of the minimal document, the camera moving
+                value:
+                  name: turntable
+                  scene:
+                    mesh:
+                      vertices:
+                      - - -0.4
+                        - 0
+                        - 0
+                      - - 0.4
+                        - 0
+                        - 0
+                      radius: 0.7
+                    field:
+                      falloff: soft
+                      threshold: 0.3
+                    camera:
+                      position:
+                      - 0
+                      - 0
+                      - 4
+                      look_at:
+                      - 0
+                      - 0
+                      - 0
+                      fov_y_deg: 40
+                      width: 32
+                      height: 24
+                    render:
+                      grid:
+                        resolution: 16
+                  frames:
+                  - {}
+                  - camera:
+                      position:
+                      - 1
+                      - 0
+                      - 4
+                  - camera:
+                      position:
+                      - 2
+                      - 0
+                      - 4
+    get:
+      tags:
+      - jobs
+      summary: Jobs, newest first, optionally of one state
+      operationId: listJobs
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: state
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - $ref: '#/components/schemas/JobState'
+          - type: 'null'
+          description: only jobs in this state
+          title: State
+        description: only jobs in this state
+      - name: limit
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 1000
+          minimum: 1
+          description: jobs per page
+          default: 100
+          title: Limit
+        description: jobs per page
+      - name: offset
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 2147483647
+          minimum: 0
+          description: jobs to skip
+          default: 0
+          title: Offset
+        description: jobs to skip
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobList'
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: state is not a job state, or limit or offset is out of range.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+  /v1/jobs/{job_id}:
+    get:
+      tags:
+      - jobs
+      summary: 'A job: its state, progress and every frame'
+      operationId: fetchJob
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: the job's id, as POST /v1/jobs gave it
+          title: Job Id
+        description: the job's id, as POST /v1/jobs gave it
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No job with that id (or it was deleted).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: job_id is not a job id (1 to 64 letters, digits, '_' or '-').
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+    delete:
+      tags:
+      - jobs
+      summary: Cancel a job and remove it, its events and its frames
+      operationId: deleteJob
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: the job's id, as POST /v1/jobs gave it
+          title: Job Id
+        description: the job's id, as POST /v1/jobs gave it
+      responses:
+        '204':
+          description: The job is canceled and removed, with its events and its files.
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No job with that id (or it was deleted).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: job_id is not a job id (1 to 64 letters, digits, '_' or '-').
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+  /v1/jobs/{job_id}/frames/{frame}:
+    get:
+      tags:
+      - jobs
+      summary: One frame of a job, as an OpenEXR file, once it is done
+      operationId: fetchJobFrame
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: the job's id, as POST /v1/jobs gave it
+          title: Job Id
+        description: the job's id, as POST /v1/jobs gave it
+      - name: frame
+        in: path
+        required: true
+        schema:
+          type: integer
+          description: the frame number, from 0
+          title: Frame
+        description: the frame number, from 0
+      - name: If-None-Match
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: If-None-Match
+      responses:
+        '200':
+          description: The frame's OpenEXR file, as the worker wrote it.
+          content:
+            image/x-exr:
+              schema:
+                type: string
+                format: binary
+          headers:
+            ETag:
+              description: the SHA-256 of the file, quoted
+              schema:
+                type: string
+            X-Isomarch-Frame:
+              description: the frame number
+              schema:
+                type: integer
+        '304':
+          description: 'If-None-Match names the frame''s ETag: the file has not changed.'
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No job with that id, or the job has no frame with that number.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '409':
+          description: 'The frame is not done: the message and X-Isomarch-Frame-State give its state (queued,
+            running, failed or canceled). Retry-After is set while it is queued or running; a failed or
+            canceled frame comes back with POST /v1/jobs/{job_id}/retry.'
+          headers:
+            Retry-After:
+              description: seconds to wait before asking again
+              schema:
+                type: integer
+            X-Isomarch-Frame-State:
+              description: the frame's state
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: job_id is not a job id, or frame is not an integer.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+  /v1/jobs/{job_id}/frames:
+    get:
+      tags:
+      - jobs
+      summary: Every frame of a job as a multipart/mixed stream, as they finish
+      operationId: streamJobFrames
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: the job's id, as POST /v1/jobs gave it
+          title: Job Id
+        description: the job's id, as POST /v1/jobs gave it
+      responses:
+        '200':
+          description: 'A multipart/mixed stream (boundary in the Content-Type). Each part is one done
+            frame: Content-Type image/x-exr, Content-ID <frame-N>, X-Isomarch-Frame N, ETag and Content-Length;
+            the frames already done come first, in frame order, then the others as they finish. When the
+            job is terminal (done, failed or canceled) a last part, Content-Type application/json and
+            Content-ID <summary>, gives the job''s id and state, the frames sent and every frame not sent
+            with its state and error; then the closing boundary. A job deleted meanwhile ends the stream
+            with state ''deleted''.'
+          content:
+            multipart/mixed:
+              schema:
+                type: string
+                format: binary
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No job with that id (or it was deleted).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '406':
+          description: 'The request does not accept multipart/mixed: send ''Accept: multipart/mixed''
+            (each frame alone is at frames[].href of the job).'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: job_id is not a job id (1 to 64 letters, digits, '_' or '-').
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+  /v1/jobs/{job_id}/events:
+    get:
+      tags:
+      - jobs
+      summary: The job's event log as Server-Sent Events, until the job is terminal
+      operationId: streamJobEvents
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: the job's id, as POST /v1/jobs gave it
+          title: Job Id
+        description: the job's id, as POST /v1/jobs gave it
+      - name: Last-Event-ID
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: integer
+            maximum: 4611686018427387904
+            minimum: 0
+          - type: 'null'
+          description: resume after this event (what an EventSource sends on reconnect)
+          title: Last-Event-Id
+        description: resume after this event (what an EventSource sends on reconnect)
+      responses:
+        '200':
+          description: 'Server-Sent Events of the job''s event log, oldest first: ''id:'' is the event''s
+            number (1, 2, ... per job), ''event:'' its type (''job'' for a state change, ''frame.started'',
+            ''frame.done'', ''frame.failed'', ...), ''data:'' a JSON object: the event''s own fields (state
+            for ''job''; frame, attempt and more for a frame event) and job_id and at (Unix seconds).
+            A reconnect with Last-Event-ID gets the events after that one. The stream ends after the job''s
+            terminal event (at once for a job that is already terminal and has nothing newer); a comment
+            line keeps an idle connection alive.'
+          content:
+            text/event-stream:
+              schema:
+                type: string
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No job with that id (or it was deleted).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: job_id is not a job id, or Last-Event-ID is not a non-negative integer.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+  /v1/jobs/{job_id}/cancel:
+    post:
+      tags:
+      - jobs
+      summary: 'Cancel a job: queued frames now, running ones at their next cancel poll'
+      operationId: cancelJob
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: the job's id, as POST /v1/jobs gave it
+          title: Job Id
+        description: the job's id, as POST /v1/jobs gave it
+      responses:
+        '202':
+          description: 'The cancel was taken: queued frames are canceled now, running ones at their next
+            cancel poll (a frame that finishes first is kept). The job is canceled once nothing runs.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '200':
+          description: 'The job was already terminal: nothing to cancel.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No job with that id (or it was deleted).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: job_id is not a job id (1 to 64 letters, digits, '_' or '-').
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+  /v1/jobs/{job_id}/retry:
+    post:
+      tags:
+      - jobs
+      summary: Queue a job's failed and canceled frames again
+      operationId: retryJob
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: the job's id, as POST /v1/jobs gave it
+          title: Job Id
+        description: the job's id, as POST /v1/jobs gave it
+      responses:
+        '202':
+          description: Every failed and canceled frame is queued again.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No job with that id (or it was deleted).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '409':
+          description: The job has no failed or canceled frame to retry.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: job_id is not a job id (1 to 64 letters, digits, '_' or '-').
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
   /v1/health:
     get:
       tags:
@@ -404,6 +1098,26 @@ paths:
       - bearerAuth: []
 components:
   schemas:
+    Animate:
+      additionalProperties: false
+      description: '``count`` frames with values interpolated along ``tracks``.'
+      properties:
+        count:
+          description: number of frames
+          maximum: 100000
+          minimum: 1
+          title: Count
+          type: integer
+        tracks:
+          description: the animated values
+          items:
+            $ref: '#/components/schemas/Track'
+          title: Tracks
+          type: array
+      required:
+      - count
+      title: Animate
+      type: object
     Camera:
       additionalProperties: false
       description: Pinhole camera of FIELD.md section 5.
@@ -537,6 +1251,9 @@ components:
           - queue_full
           - render_timeout
           - render_failed
+          - conflict
+          - not_ready
+          - not_acceptable
           - internal_error
           title: Code
           description: machine-readable error kind
@@ -652,6 +1369,41 @@ components:
       - threshold
       title: FieldSpec
       type: object
+    FrameCounts:
+      properties:
+        queued:
+          type: integer
+          title: Queued
+          default: 0
+        running:
+          type: integer
+          title: Running
+          default: 0
+        done:
+          type: integer
+          title: Done
+          default: 0
+        failed:
+          type: integer
+          title: Failed
+          default: 0
+        canceled:
+          type: integer
+          title: Canceled
+          default: 0
+      additionalProperties: false
+      type: object
+      title: FrameCounts
+      description: How many of a job's frames are in each state.
+    FrameState:
+      type: string
+      enum:
+      - queued
+      - running
+      - done
+      - failed
+      - canceled
+      title: FrameState
     GridSettings:
       additionalProperties: false
       description: Quality knobs of the grid method (the 2005 note's method).
@@ -709,6 +1461,338 @@ components:
       - render_timeout_s
       title: Health
       description: Liveness and readiness of the service.
+    Job:
+      properties:
+        id:
+          type: string
+          title: Id
+        name:
+          type: string
+          title: Name
+        priority:
+          type: integer
+          title: Priority
+        state:
+          $ref: '#/components/schemas/JobState'
+        cancel_requested:
+          type: boolean
+          title: Cancel Requested
+        frame_count:
+          type: integer
+          title: Frame Count
+        counts:
+          $ref: '#/components/schemas/FrameCounts'
+        progress:
+          type: number
+          title: Progress
+          description: done frames / frame_count, from 0 to 1
+        eta_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Eta S
+          description: estimated seconds until the last frame is done; null until a frame is
+        timings:
+          $ref: '#/components/schemas/JobTimings'
+        links:
+          $ref: '#/components/schemas/JobLinks'
+        attempts:
+          type: integer
+          title: Attempts
+          description: frame starts over all frames (restarts and retries count)
+        frames:
+          items:
+            $ref: '#/components/schemas/JobFrame'
+          type: array
+          title: Frames
+      additionalProperties: false
+      type: object
+      required:
+      - id
+      - name
+      - priority
+      - state
+      - cancel_requested
+      - frame_count
+      - counts
+      - progress
+      - eta_s
+      - timings
+      - links
+      - attempts
+      - frames
+      title: Job
+      description: The job resource (GET /v1/jobs/{job_id}).
+    JobDocument:
+      additionalProperties: false
+      description: What POST /v1/jobs takes.
+      properties:
+        name:
+          default: job
+          maxLength: 200
+          minLength: 1
+          title: Name
+          type: string
+        priority:
+          default: 0
+          description: higher runs first; ties run in submission order
+          maximum: 100
+          minimum: -100
+          title: Priority
+          type: integer
+        scene:
+          additionalProperties: true
+          description: the scene every frame starts from
+          title: Scene
+          type: object
+        frames:
+          anyOf:
+          - items:
+              additionalProperties: true
+              type: object
+            maxItems: 100000
+            type: array
+          - type: 'null'
+          default: null
+          description: one JSON merge patch (RFC 7396) of the scene per frame; {} renders it as is
+          title: Frames
+        animate:
+          anyOf:
+          - $ref: '#/components/schemas/Animate'
+          - type: 'null'
+          default: null
+      required:
+      - scene
+      title: JobDocument
+      type: object
+    JobFrame:
+      properties:
+        frame:
+          type: integer
+          title: Frame
+          description: the frame number (0-based index in the job document)
+        state:
+          $ref: '#/components/schemas/FrameState'
+        attempts:
+          type: integer
+          title: Attempts
+          description: times the frame was started (a restart counts)
+        failures:
+          type: integer
+          title: Failures
+          description: failed tries since the last retry
+        error:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Error
+          description: the last failure's message
+        started_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Started At
+          description: start of the last attempt (Unix seconds)
+        finished_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Finished At
+          description: end of the last attempt (Unix seconds)
+        render_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Render S
+          description: the renderer's time for the frame
+        total_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Total S
+          description: task start to file written (render, EXR encoding, write)
+        worker:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Worker
+          description: the worker that rendered it
+        bytes:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Bytes
+          description: size of the EXR file, once done
+        sha256:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Sha256
+          description: SHA-256 of the EXR file (its ETag), once done
+        href:
+          type: string
+          title: Href
+          description: GET it for the EXR (409 until it is done)
+      additionalProperties: false
+      type: object
+      required:
+      - frame
+      - state
+      - attempts
+      - failures
+      - error
+      - started_at
+      - finished_at
+      - render_s
+      - total_s
+      - worker
+      - bytes
+      - sha256
+      - href
+      title: JobFrame
+      description: One frame of a job.
+    JobLinks:
+      properties:
+        self:
+          type: string
+          title: Self
+        frames:
+          type: string
+          title: Frames
+          description: 'every frame, streamed (Accept: multipart/mixed)'
+        events:
+          type: string
+          title: Events
+          description: the event log (text/event-stream)
+        cancel:
+          type: string
+          title: Cancel
+        retry:
+          type: string
+          title: Retry
+      additionalProperties: false
+      type: object
+      required:
+      - self
+      - frames
+      - events
+      - cancel
+      - retry
+      title: JobLinks
+      description: Where the job's parts are.
+    JobList:
+      properties:
+        jobs:
+          items:
+            $ref: '#/components/schemas/JobSummary'
+          type: array
+          title: Jobs
+        limit:
+          type: integer
+          title: Limit
+        offset:
+          type: integer
+          title: Offset
+      additionalProperties: false
+      type: object
+      required:
+      - jobs
+      - limit
+      - offset
+      title: JobList
+      description: Jobs, newest first.
+    JobState:
+      type: string
+      enum:
+      - queued
+      - running
+      - done
+      - failed
+      - canceled
+      title: JobState
+    JobSummary:
+      properties:
+        id:
+          type: string
+          title: Id
+        name:
+          type: string
+          title: Name
+        priority:
+          type: integer
+          title: Priority
+        state:
+          $ref: '#/components/schemas/JobState'
+        cancel_requested:
+          type: boolean
+          title: Cancel Requested
+        frame_count:
+          type: integer
+          title: Frame Count
+        counts:
+          $ref: '#/components/schemas/FrameCounts'
+        progress:
+          type: number
+          title: Progress
+          description: done frames / frame_count, from 0 to 1
+        eta_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Eta S
+          description: estimated seconds until the last frame is done; null until a frame is
+        timings:
+          $ref: '#/components/schemas/JobTimings'
+        links:
+          $ref: '#/components/schemas/JobLinks'
+      additionalProperties: false
+      type: object
+      required:
+      - id
+      - name
+      - priority
+      - state
+      - cancel_requested
+      - frame_count
+      - counts
+      - progress
+      - eta_s
+      - timings
+      - links
+      title: JobSummary
+      description: A job without its frame list (GET /v1/jobs).
+    JobTimings:
+      properties:
+        created_at:
+          type: number
+          title: Created At
+        started_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Started At
+          description: the first frame's start; null before it
+        finished_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Finished At
+          description: when the job reached its terminal state; null before
+        elapsed_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Elapsed S
+          description: finished_at (or now, while it runs) minus started_at; null before a start
+      additionalProperties: false
+      type: object
+      required:
+      - created_at
+      - started_at
+      - finished_at
+      - elapsed_s
+      title: JobTimings
+      description: When the job was submitted, started and finished (Unix seconds).
     Limits:
       properties:
         max_pixels:
@@ -1033,6 +2117,27 @@ components:
       - field
       - camera
       title: Scene
+      type: object
+    Track:
+      additionalProperties: false
+      description: 'One animated value: ``path`` moves linearly from ``from`` (first frame) to ``to``
+        (last).'
+      properties:
+        path:
+          description: JSON pointer into the scene, e.g. /camera/position
+          title: Path
+          type: string
+        from:
+          description: value at the first frame
+          title: From
+        to:
+          description: value at the last frame
+          title: To
+      required:
+      - path
+      - from
+      - to
+      title: Track
       type: object
   securitySchemes:
     bearerAuth:

@@ -1,7 +1,11 @@
-"""The one place that wires the service: settings -> renderers -> queue -> routes.
+"""The one place that wires the service: settings -> renderers -> queue, jobs -> routes.
 
 ``create_app(settings)`` builds the renderers (one OpenCL context each, made once here, never
-per request), the bounded render queue in front of them, the metrics registry and the routers.
+per request), the bounded render queue in front of them, the job manager (its store under
+``settings.data_dir``; in embedded mode its workers render on the same renderers, whose own
+lock keeps one render at a time each), the metrics registry and the routers. The lifespan
+starts the queue, renders the warm-up frame, then starts the jobs (frames left running by a
+stopped service are queued again); on shutdown the jobs stop first, then the queue.
 Tests may hand in renderers they already hold, so that one OpenCL context serves many apps.
 """
 
@@ -16,16 +20,21 @@ from typing import Any
 import anyio
 from fastapi import FastAPI
 
-from .api import devices, health, metrics, render
+from .api import devices, health, jobs, metrics, render
 from .api.deps import Service
 from .api.errors import CatchAllMiddleware, install_handlers
 from .api.observe import Metrics, ObserveMiddleware
 from .api.openapi import install_openapi
 from .api.pool import RendererLike, RenderPool
+from .jobs.manager import JobManager
+from .jobs.wiring import make_manager
 from .render.scene import Scene
 from .settings import Settings
 
 log = logging.getLogger("isomarch.server")
+
+#: threads the job streams (multipart frames, SSE events) may block in at once, waiting for news
+STREAM_WAITERS = 64
 
 #: A frame small enough to render in milliseconds: compiles the default kernel at start-up.
 WARMUP_SCENE: dict[str, Any] = {
@@ -80,6 +89,10 @@ def create_app(
         m.running.set(p.running)
 
     pool.on_change = _gauges
+
+    def _manager() -> JobManager:
+        return make_manager(settings, renderers, engine.RenderCancelled)
+
     service = Service(
         settings=settings,
         pool=pool,
@@ -87,19 +100,32 @@ def create_app(
         list_devices=list_devices or engine.list_devices,
         selected_devices=[n for n in map(_device_name, renderers) if n],
         version=_version(),
+        jobs=_manager(),
     )
+    lives = 0
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        nonlocal lives
+        # A stopped manager has closed its store and does not start again; a second life of
+        # the app (test clients, ASGI fuzzers enter the lifespan more than once) gets a new one
+        # on the same store, which requeues what the last one left running.
+        if lives:
+            service.jobs = _manager()
+        lives += 1
+        manager = service.jobs
         pool.start()
         if settings.warmup:
             scene = Scene.model_validate(WARMUP_SCENE)
             for r in pool.renderers:
                 await anyio.to_thread.run_sync(lambda r=r: r.render(scene).to_exr())
             log.info("warm-up render done on %d renderer(s)", len(pool.renderers))
+        service.stream_limiter = anyio.CapacityLimiter(STREAM_WAITERS)
+        await anyio.to_thread.run_sync(manager.start)
         try:
             yield
         finally:
+            await anyio.to_thread.run_sync(manager.stop)
             pool.stop()
 
     app = FastAPI(
@@ -113,7 +139,7 @@ def create_app(
     app.state.metrics = m
     app.state.token = settings.token.get_secret_value() if settings.token else None
     install_handlers(app)
-    for module in (render, health, devices, metrics):
+    for module in (render, jobs, health, devices, metrics):
         app.include_router(module.router)
     install_openapi(app)
     # Last added is outermost: ids and counting see every response, the 500 catch-all included.

@@ -6,8 +6,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
+import anyio
 from fastapi import Depends, Request
 
+from ..jobs.manager import JobManager
 from ..settings import Settings
 from .observe import Metrics
 from .pool import RenderPool
@@ -24,6 +26,11 @@ class Service:
     #: names of the devices the renderers run on, to mark them in GET /v1/devices
     selected_devices: list[str]
     version: str
+    #: the jobs: the only writer of job and frame state
+    jobs: JobManager
+    #: threads the job streams block in while they wait for news (their own, so that open
+    #: streams never take the threads the other routes run on); made by the app's lifespan
+    stream_limiter: anyio.CapacityLimiter | None = None
 
 
 def get_service(request: Request) -> Service:

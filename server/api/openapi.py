@@ -1,8 +1,9 @@
 """The app's OpenAPI document, generated from its routes and models.
 
 openapi.yaml at the repository root is the contract; tests/contract/ compares it with what this
-function builds, operation by operation and schema by schema. The render endpoints read their
-body by hand (JSON or multipart), so the scene models are added to the components here.
+function builds, operation by operation and schema by schema. The render and job endpoints read
+their body by hand (size limits while streaming), so the scene and job document models are added
+to the components here.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
 
+from ..jobs.model import JobDocument
 from ..render.scene import Scene
 
 TITLE = "isomarch"
@@ -31,7 +33,8 @@ def build_openapi(app: FastAPI) -> dict[str, Any]:
         routes=app.routes,
     )
     _, defs = models_json_schema(
-        [(Scene, "validation")], ref_template="#/components/schemas/{model}"
+        [(Scene, "validation"), (JobDocument, "validation")],
+        ref_template="#/components/schemas/{model}",
     )
     components = schema.setdefault("components", {}).setdefault("schemas", {})
     for name, model_schema in defs.get("$defs", {}).items():

@@ -10,6 +10,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..jobs.states import FrameState, JobState
+
 ErrorCode = Literal[
     "bad_request",
     "validation_error",
@@ -22,6 +24,9 @@ ErrorCode = Literal[
     "queue_full",
     "render_timeout",
     "render_failed",
+    "conflict",
+    "not_ready",
+    "not_acceptable",
     "internal_error",
 ]
 
@@ -127,3 +132,90 @@ class RenderCheck(_Body):
     )
     channels: list[str] = Field(description="EXR channels the frame would have")
     limits: Limits
+
+
+# -- jobs (animations): the job resource and its frames
+class FrameCounts(_Body):
+    """How many of a job's frames are in each state."""
+
+    queued: int = 0
+    running: int = 0
+    done: int = 0
+    failed: int = 0
+    canceled: int = 0
+
+
+class JobTimings(_Body):
+    """When the job was submitted, started and finished (Unix seconds)."""
+
+    created_at: float
+    started_at: float | None = Field(description="the first frame's start; null before it")
+    finished_at: float | None = Field(
+        description="when the job reached its terminal state; null before"
+    )
+    elapsed_s: float | None = Field(
+        description="finished_at (or now, while it runs) minus started_at; null before a start"
+    )
+
+
+class JobLinks(_Body):
+    """Where the job's parts are."""
+
+    self: str
+    frames: str = Field(description="every frame, streamed (Accept: multipart/mixed)")
+    events: str = Field(description="the event log (text/event-stream)")
+    cancel: str
+    retry: str
+
+
+class JobFrame(_Body):
+    """One frame of a job."""
+
+    frame: int = Field(description="the frame number (0-based index in the job document)")
+    state: FrameState
+    attempts: int = Field(description="times the frame was started (a restart counts)")
+    failures: int = Field(description="failed tries since the last retry")
+    error: str | None = Field(description="the last failure's message")
+    started_at: float | None = Field(description="start of the last attempt (Unix seconds)")
+    finished_at: float | None = Field(description="end of the last attempt (Unix seconds)")
+    render_s: float | None = Field(description="the renderer's time for the frame")
+    total_s: float | None = Field(
+        description="task start to file written (render, EXR encoding, write)"
+    )
+    worker: str | None = Field(description="the worker that rendered it")
+    bytes: int | None = Field(description="size of the EXR file, once done")
+    sha256: str | None = Field(description="SHA-256 of the EXR file (its ETag), once done")
+    href: str = Field(description="GET it for the EXR (409 until it is done)")
+
+
+class JobSummary(_Body):
+    """A job without its frame list (GET /v1/jobs)."""
+
+    id: str
+    name: str
+    priority: int
+    state: JobState
+    cancel_requested: bool
+    frame_count: int
+    counts: FrameCounts
+    progress: float = Field(description="done frames / frame_count, from 0 to 1")
+    eta_s: float | None = Field(
+        description="estimated seconds until the last frame is done; null until a frame is"
+    )
+    timings: JobTimings
+    links: JobLinks
+
+
+class Job(JobSummary):
+    """The job resource (GET /v1/jobs/{job_id})."""
+
+    attempts: int = Field(description="frame starts over all frames (restarts and retries count)")
+    frames: list[JobFrame]
+
+
+class JobList(_Body):
+    """Jobs, newest first."""
+
+    jobs: list[JobSummary]
+    limit: int
+    offset: int

@@ -26,9 +26,11 @@ def _plain(obj: Any) -> Any:
 
 
 @pytest.fixture(scope="module")
-def generated() -> dict[str, Any]:
-    # A stand-in renderer: building the schema touches no device.
-    app = create_app(Settings(warmup=False), renderers=[object()])  # type: ignore[list-item]
+def generated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    # A stand-in renderer: building the schema touches no device (and no job store is opened
+    # before the lifespan; the data dir is a scratch one all the same).
+    settings = Settings(warmup=False, data_dir=tmp_path_factory.mktemp("data"))
+    app = create_app(settings, renderers=[object()])  # type: ignore[list-item]
     return _plain(app.openapi())
 
 
@@ -86,7 +88,10 @@ def test_schema_matches(name: str, spec_plain: dict[str, Any], generated: dict[s
 
 
 def test_operation_ids_are_verb_first(spec_plain: dict[str, Any]) -> None:
-    verbs = ("render", "check", "fetch", "list", "submit", "cancel", "delete", "update")
+    verbs = (
+        "render", "check", "fetch", "list", "submit", "cancel", "retry", "delete", "update",
+        "stream",
+    )
     for name, op in _operations(spec_plain).items():
         assert op["operationId"].startswith(verbs), name
 

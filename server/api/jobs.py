@@ -1,0 +1,838 @@
+"""The jobs resource: animations submitted as jobs of frames, rendered in the background.
+
+``POST /v1/jobs`` takes a job document (server/jobs/model.py), checks every frame's scene with
+the same gates as ``POST /v1/render`` (the scene model, the cheap limits, the grid-cell limit)
+before anything is queued, and answers 201 with the job. The job manager owns every state
+change; these routes only read it and ask it for things, always from a worker thread (the store
+is SQLite), so the event loop never blocks.
+
+Two streams follow a job until it is terminal: ``GET /v1/jobs/{id}/frames`` (multipart/mixed,
+one EXR per part, then a JSON part that says how the job ended) and ``GET /v1/jobs/{id}/events``
+(Server-Sent Events of the job's event log, resumable with Last-Event-ID). Both wait for news
+with ``JobManager.wait`` on a thread of their own limiter, so open streams never starve the
+threads the other routes use.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import secrets
+import time
+from collections.abc import AsyncIterator, Callable
+from typing import Annotated, Any, TypeVar
+
+import anyio
+from fastapi import APIRouter, Header, Path, Query, Request, Response
+from fastapi.responses import StreamingResponse
+from pydantic import ValidationError
+from python_multipart.multipart import parse_options_header
+from sse_starlette.sse import EventSourceResponse
+
+from ..jobs.manager import (
+    Event,
+    FrameNotFound,
+    FrameNotReady,
+    FrameView,
+    JobConflict,
+    JobNotFound,
+    JobView,
+)
+from ..jobs.model import FrameInvalid, JobDocument, frame_scenes
+from ..jobs.states import FrameState, JobState
+from ..render.prep import UnrenderableScene
+from ..render.scene import Scene
+from .deps import Service, ServiceDep
+from .errors import ApiError, validation_api_error
+from .render import EXR_MEDIA_TYPE, check_cheap_limits, check_cost_limits
+from .schemas import (
+    Error,
+    FrameCounts,
+    Job,
+    JobFrame,
+    JobLinks,
+    JobList,
+    JobSummary,
+    JobTimings,
+)
+from .security import Authorized
+from .uploads import _declared_length, _too_large
+
+router = APIRouter(prefix="/v1", tags=["jobs"], dependencies=[Authorized])
+
+T = TypeVar("T")
+
+TERMINAL = frozenset({JobState.done, JobState.failed, JobState.canceled})
+
+#: what a job id looks like; anything else is answered 404 without asking the store
+_JOB_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+#: longest blocking wait of a stream's thread for news (it loops; shorter means a closed
+#: connection is noticed sooner)
+WAIT_S = 5.0
+
+#: keep-alive comment interval of the event stream
+PING_S = 15.0
+
+MULTIPART_MIXED = "multipart/mixed"
+
+
+# -- documentation of the responses
+def _error(description: str, headers: dict[str, Any] | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {"model": Error, "description": description}
+    if headers:
+        out["headers"] = headers
+    return out
+
+
+def _header(description: str, type_: str = "string") -> dict[str, Any]:
+    return {"description": description, "schema": {"type": type_}}
+
+
+_401 = _error(
+    "The service has a token and the request does not carry it.",
+    {"WWW-Authenticate": _header("Bearer")},
+)
+_404_JOB = _error("No job with that id (or it was deleted).")
+_500 = _error("An unexpected error; the body carries only the request id.")
+_LOCATION = {"Location": _header("the job's URL, /v1/jobs/{job_id}")}
+
+SUBMIT_REQUEST_BODY: dict[str, Any] = {
+    "required": True,
+    "description": "The job document: a scene (the Scene document of POST /v1/render), and "
+    "'frames' (one JSON merge patch of the scene per frame, RFC 7396) and/or 'animate' (count "
+    "frames whose values move linearly along tracks). Every frame's scene is validated, and "
+    "checked against the render limits, before the job is accepted.",
+    "content": {
+        "application/json": {
+            "schema": {"$ref": "#/components/schemas/JobDocument"},
+            "examples": {
+                "turntable": {
+                    "summary": "three frames of the minimal document, the camera moving",
+                    "value": {
+                        "name": "turntable",
+                        "scene": {
+                            "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7},
+                            "field": {"falloff": "soft", "threshold": 0.3},
+                            "camera": {
+                                "position": [0, 0, 4],
+                                "look_at": [0, 0, 0],
+                                "fov_y_deg": 40,
+                                "width": 32,
+                                "height": 24,
+                            },
+                            "render": {"grid": {"resolution": 16}},
+                        },
+                        "frames": [
+                            {},
+                            {"camera": {"position": [1, 0, 4]}},
+                            {"camera": {"position": [2, 0, 4]}},
+                        ],
+                    },
+                }
+            },
+        }
+    },
+}
+
+SUBMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "model": Job,
+        "description": "The Idempotency-Key was seen before with the same document: the job "
+        "it made, unchanged (nothing new is queued).",
+        "headers": _LOCATION,
+    },
+    201: {"model": Job, "description": "The job, queued.", "headers": _LOCATION},
+    400: _error("The body cannot be read (bad Content-Length)."),
+    401: _401,
+    409: _error(
+        "The Idempotency-Key was used before with another document (field: Idempotency-Key). "
+        "A key names one submission; use a new key for a new job."
+    ),
+    413: _error("The job document is larger than max_body_bytes (limit and setting say so)."),
+    415: _error("The Content-Type is not application/json."),
+    422: _error(
+        "The document is invalid, or one frame's scene is invalid or over a render limit. For a "
+        "frame, field is 'frames.<k>.<field of the scene>' (e.g. frames.17.camera.width) and "
+        "the message starts with 'frame <k>: '; more frames than max_job_frames is refused "
+        "with that limit and setting."
+    ),
+    500: _500,
+}
+
+_422_ID = _error("job_id is not a job id (1 to 64 letters, digits, '_' or '-').")
+
+JOB_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: _401,
+    404: _404_JOB,
+    422: _422_ID,
+    500: _500,
+}
+
+FRAME_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "description": "The frame's OpenEXR file, as the worker wrote it.",
+        "content": {EXR_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+        "headers": {
+            "ETag": _header("the SHA-256 of the file, quoted"),
+            "X-Isomarch-Frame": _header("the frame number", "integer"),
+        },
+    },
+    304: {"description": "If-None-Match names the frame's ETag: the file has not changed."},
+    401: _401,
+    404: _error("No job with that id, or the job has no frame with that number."),
+    409: _error(
+        "The frame is not done: the message and X-Isomarch-Frame-State give its state "
+        "(queued, running, failed or canceled). Retry-After is set while it is queued or "
+        "running; a failed or canceled frame comes back with POST /v1/jobs/{job_id}/retry.",
+        {
+            "Retry-After": _header("seconds to wait before asking again", "integer"),
+            "X-Isomarch-Frame-State": _header("the frame's state"),
+        },
+    ),
+    422: _error("job_id is not a job id, or frame is not an integer."),
+    500: _500,
+}
+
+STREAM_FRAMES_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "description": "A multipart/mixed stream (boundary in the Content-Type). Each part is "
+        "one done frame: Content-Type image/x-exr, Content-ID <frame-N>, X-Isomarch-Frame N, "
+        "ETag and Content-Length; the frames already done come first, in frame order, then the "
+        "others as they finish. When the job is terminal (done, failed or canceled) a last "
+        "part, Content-Type application/json and Content-ID <summary>, gives the job's id and "
+        "state, the frames sent and every frame not sent with its state and error; then the "
+        "closing boundary. A job deleted meanwhile ends the stream with state 'deleted'.",
+        "content": {MULTIPART_MIXED: {"schema": {"type": "string", "format": "binary"}}},
+    },
+    401: _401,
+    404: _404_JOB,
+    406: _error(
+        "The request does not accept multipart/mixed: send 'Accept: multipart/mixed' (each "
+        "frame alone is at frames[].href of the job)."
+    ),
+    422: _422_ID,
+    500: _500,
+}
+
+STREAM_EVENTS_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "description": "Server-Sent Events of the job's event log, oldest first: 'id:' is the "
+        "event's number (1, 2, ... per job), 'event:' its type ('job' for a state change, "
+        "'frame.started', 'frame.done', 'frame.failed', ...), 'data:' a JSON object: the "
+        "event's own fields (state for 'job'; frame, attempt and more for a frame event) and "
+        "job_id and at (Unix seconds). A reconnect with Last-Event-ID gets the events after "
+        "that one. The stream ends after the job's terminal event (at once for a job that is "
+        "already terminal and has nothing newer); a comment line keeps an idle connection "
+        "alive.",
+        "content": {"text/event-stream": {"schema": {"type": "string"}}},
+    },
+    401: _401,
+    404: _404_JOB,
+    422: _error("job_id is not a job id, or Last-Event-ID is not a non-negative integer."),
+    500: _500,
+}
+
+CANCEL_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"model": Job, "description": "The job was already terminal: nothing to cancel."},
+    202: {
+        "model": Job,
+        "description": "The cancel was taken: queued frames are canceled now, running ones at "
+        "their next cancel poll (a frame that finishes first is kept). The job is canceled "
+        "once nothing runs.",
+    },
+    **JOB_RESPONSES,
+}
+
+RETRY_RESPONSES: dict[int | str, dict[str, Any]] = {
+    202: {"model": Job, "description": "Every failed and canceled frame is queued again."},
+    401: _401,
+    404: _404_JOB,
+    409: _error("The job has no failed or canceled frame to retry."),
+    422: _422_ID,
+    500: _500,
+}
+
+DELETE_RESPONSES: dict[int | str, dict[str, Any]] = {
+    204: {"description": "The job is canceled and removed, with its events and its files."},
+    **JOB_RESPONSES,
+}
+
+
+# -- helpers
+async def _call(fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)`` on a worker thread (the store is SQLite)."""
+    return await anyio.to_thread.run_sync(lambda: fn(*args))
+
+
+def _not_found(job_id: str) -> ApiError:
+    shown = job_id if _JOB_ID.match(job_id) else job_id[:64].encode("ascii", "replace").decode()
+    return ApiError(404, "not_found", f"no job {shown!r}", field="job_id")
+
+
+def _check_id(job_id: str) -> None:
+    if not _JOB_ID.match(job_id):
+        raise _not_found(job_id)
+
+
+async def _get(svc: Service, job_id: str, *, frames: bool = True) -> JobView:
+    _check_id(job_id)
+    try:
+        return await _call(lambda: svc.jobs.get(job_id, frames=frames))
+    except JobNotFound:
+        raise _not_found(job_id) from None
+
+
+def _links(job_id: str) -> JobLinks:
+    base = f"/v1/jobs/{job_id}"
+    return JobLinks(
+        self=base,
+        frames=f"{base}/frames",
+        events=f"{base}/events",
+        cancel=f"{base}/cancel",
+        retry=f"{base}/retry",
+    )
+
+
+def _summary_fields(v: JobView, now: float) -> dict[str, Any]:
+    end = v.finished_at if v.finished_at is not None else now
+    return dict(
+        id=v.id,
+        name=v.name,
+        priority=v.priority,
+        state=v.state,
+        cancel_requested=v.cancel_requested,
+        frame_count=v.frame_count,
+        counts=FrameCounts(**{s.value: int(v.counts.get(s.value, 0)) for s in FrameState}),
+        progress=v.progress,
+        eta_s=v.eta_s,
+        timings=JobTimings(
+            created_at=v.created_at,
+            started_at=v.started_at,
+            finished_at=v.finished_at,
+            elapsed_s=max(0.0, end - v.started_at) if v.started_at is not None else None,
+        ),
+        links=_links(v.id),
+    )
+
+
+def _frame(job_id: str, f: FrameView) -> JobFrame:
+    return JobFrame(
+        frame=f.frame,
+        state=f.state,
+        attempts=f.attempts,
+        failures=f.failures,
+        error=f.error,
+        started_at=f.started_at,
+        finished_at=f.finished_at,
+        render_s=f.render_s,
+        total_s=f.total_s,
+        worker=f.worker,
+        bytes=f.bytes,
+        sha256=f.sha256,
+        href=f"/v1/jobs/{job_id}/frames/{f.frame}",
+    )
+
+
+def job_resource(v: JobView) -> Job:
+    return Job(
+        **_summary_fields(v, time.time()),
+        attempts=sum(f.attempts for f in v.frames),
+        frames=[_frame(v.id, f) for f in v.frames],
+    )
+
+
+def _location(job_id: str) -> str:
+    return f"/v1/jobs/{job_id}"
+
+
+# -- submission: every frame checked before anything is queued
+async def _read_document(request: Request, svc: Service) -> bytes:
+    limit = svc.settings.max_body_bytes
+    declared = _declared_length(request)
+    if declared is not None and declared > limit:
+        raise _too_large("the job document", "body", limit, "max_body_bytes")
+    media_type, _ = parse_options_header(request.headers.get("content-type"))
+    if not (media_type == b"application/json" or media_type.endswith(b"+json")):
+        shown = media_type.decode("latin-1")[:60] or "none"
+        raise ApiError(
+            415,
+            "unsupported_media_type",
+            f"Content-Type {shown!r} is not accepted: send the job document as application/json",
+            field="Content-Type",
+        )
+    buf = bytearray()
+    async for chunk in request.stream():
+        buf += chunk
+        if len(buf) > limit:
+            raise _too_large("the job document", "body", limit, "max_body_bytes")
+    return bytes(buf)
+
+
+def _in_frame(k: int, err: ApiError) -> ApiError:
+    """``err`` of frame ``k``'s scene, said so in its field and message."""
+    body = err.body
+    body.field = f"frames.{k}.{body.field}" if body.field else f"frames.{k}"
+    body.message = f"frame {k}: {body.message}"
+    return err
+
+
+def _frame_invalid(exc: FrameInvalid) -> ApiError:
+    err = validation_api_error(exc.error, prefix=f"frames.{exc.frame}")
+    err.body.message = f"frame {exc.frame}: {err.body.message}"
+    return err
+
+
+def _check_frames(doc: JobDocument, svc: Service) -> None:
+    """Every frame through the gates of POST /v1/render (runs on a worker thread)."""
+    try:
+        scenes = frame_scenes(doc)
+    except FrameInvalid as exc:
+        raise _frame_invalid(exc) from None
+    estimate = svc.pool.renderers[0].estimate
+    # The grid-cell count depends on the mesh, the field and the render settings, never on
+    # the camera: frames that differ only in their camera (most animations) share one estimate.
+    estimates: dict[str, dict[str, Any]] = {}
+    for k, scene in enumerate(scenes):
+        try:
+            check_cheap_limits(scene, svc)
+            key = _cost_key(scene)
+            if key not in estimates:
+                estimates[key] = estimate(scene)
+            check_cost_limits(scene, estimates[key], svc)
+        except ApiError as err:
+            raise _in_frame(k, err) from None
+        except UnrenderableScene as exc:  # what the render route's handler answers, per frame
+            err = ApiError(422, "limit_exceeded", str(exc), field=exc.field, limit=exc.limit)
+            raise _in_frame(k, err) from None
+
+
+def _cost_key(scene: Scene) -> str:
+    return scene.model_dump_json(include={"mesh", "field", "render"})
+
+
+def _frame_limit(doc: JobDocument, svc: Service) -> None:
+    limit = svc.settings.max_job_frames
+    n = doc.frame_count
+    if n > limit:
+        field = "frames" if doc.frames is not None else "animate.count"
+        raise ApiError(
+            422,
+            "limit_exceeded",
+            f"the job has {n} frames, which is over the limit of {limit} (setting max_job_frames)",
+            field=field,
+            limit=limit,
+            setting="max_job_frames",
+        )
+
+
+# -- the routes
+@router.post(
+    "/jobs",
+    operation_id="submitJob",
+    summary="Submit an animation: a scene and one patch of it per frame",
+    status_code=201,
+    response_model=Job,
+    responses=SUBMIT_RESPONSES,
+    openapi_extra={"requestBody": SUBMIT_REQUEST_BODY},
+)
+async def submit_job(
+    request: Request,
+    response: Response,
+    svc: ServiceDep,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            alias="Idempotency-Key",
+            min_length=1,
+            max_length=200,
+            pattern=r"^[\x21-\x7e]+$",
+            description="a client-chosen key (printable ASCII, at most 200 characters): a "
+            "resubmission with the same key and document gets the same job (200), never a "
+            "second one",
+        ),
+    ] = None,
+) -> Job:
+    raw = await _read_document(request, svc)
+    try:
+        doc = JobDocument.model_validate_json(raw, strict=True)
+    except ValidationError as exc:
+        raise validation_api_error(exc) from None
+    _frame_limit(doc, svc)
+    await anyio.to_thread.run_sync(_check_frames, doc, svc)
+    try:
+        view, created = await _call(svc.jobs.submit, doc, idempotency_key)
+    except JobConflict as exc:
+        raise ApiError(
+            409,
+            "conflict",
+            f"{exc} (Idempotency-Key {idempotency_key!r}): use a new key for a new job"
+            if str(exc)
+            else f"Idempotency-Key {idempotency_key!r} was used with another document: use a "
+            "new key for a new job",
+            field="Idempotency-Key",
+        ) from None
+    except FrameInvalid as exc:  # the manager's own check; the one above should have caught it
+        raise _frame_invalid(exc) from None
+    response.status_code = 201 if created else 200
+    response.headers["Location"] = _location(view.id)
+    return job_resource(view)
+
+
+@router.get(
+    "/jobs",
+    operation_id="listJobs",
+    summary="Jobs, newest first, optionally of one state",
+    response_model=JobList,
+    responses={
+        401: _401,
+        422: _error("state is not a job state, or limit or offset is out of range."),
+        500: _500,
+    },
+)
+async def list_jobs(
+    svc: ServiceDep,
+    state: Annotated[JobState | None, Query(description="only jobs in this state")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000, description="jobs per page")] = 100,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1, description="jobs to skip")] = 0,
+) -> JobList:
+    views = await _call(lambda: svc.jobs.list(state=state, limit=limit, offset=offset))
+    now = time.time()
+    return JobList(
+        jobs=[JobSummary(**_summary_fields(v, now)) for v in views], limit=limit, offset=offset
+    )
+
+
+JobId = Annotated[
+    str,
+    Path(
+        pattern=_JOB_ID.pattern,
+        max_length=64,
+        description="the job's id, as POST /v1/jobs gave it",
+    ),
+]
+
+
+@router.get(
+    "/jobs/{job_id}",
+    operation_id="fetchJob",
+    summary="A job: its state, progress and every frame",
+    response_model=Job,
+    responses=JOB_RESPONSES,
+)
+async def fetch_job(job_id: JobId, svc: ServiceDep) -> Job:
+    return job_resource(await _get(svc, job_id))
+
+
+def _etag(data: bytes) -> str:
+    return '"' + hashlib.sha256(data).hexdigest() + '"'
+
+
+def _retry_after(view: JobView) -> int:
+    eta = view.eta_s
+    if eta is None or not math.isfinite(eta):
+        return 2
+    return max(1, min(60, math.ceil(eta)))
+
+
+def _not_ready(job_id: str, exc: FrameNotReady, view: JobView) -> ApiError:
+    state = exc.state
+    headers = {"X-Isomarch-Frame-State": state.value}
+    if state in (FrameState.queued, FrameState.running):
+        after = _retry_after(view)
+        headers["Retry-After"] = str(after)
+        how = f"retry after {after} s"
+    else:
+        how = f"POST /v1/jobs/{job_id}/retry renders it again"
+    return ApiError(
+        409,
+        "not_ready",
+        f"frame {exc.frame} is {state.value}, not done: {how}",
+        field="frame",
+        headers=headers,
+    )
+
+
+@router.get(
+    "/jobs/{job_id}/frames/{frame}",
+    operation_id="fetchJobFrame",
+    summary="One frame of a job, as an OpenEXR file, once it is done",
+    response_class=Response,
+    responses=FRAME_RESPONSES,
+)
+async def fetch_job_frame(
+    job_id: JobId,
+    frame: Annotated[int, Path(description="the frame number, from 0")],
+    svc: ServiceDep,
+    if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
+) -> Response:
+    view = await _get(svc, job_id, frames=False)
+    missing = ApiError(
+        404,
+        "not_found",
+        f"job {job_id!r} has no frame {frame} (it has "
+        f"{view.frame_count}: 0 to {view.frame_count - 1})",
+        field="frame",
+    )
+    if not 0 <= frame < view.frame_count:
+        raise missing
+    try:
+        path = await _call(svc.jobs.frame_path, job_id, frame)
+        data = await _call(path.read_bytes)
+    except FrameNotReady as exc:
+        raise _not_ready(job_id, exc, view) from None
+    except (FrameNotFound, FileNotFoundError):
+        raise missing from None
+    except JobNotFound:
+        raise _not_found(job_id) from None
+    etag = _etag(data)
+    headers = {"ETag": etag, "X-Isomarch-Frame": str(frame)}
+    if if_none_match is not None and etag in {t.strip() for t in if_none_match.split(",")}:
+        return Response(status_code=304, headers=headers)
+    return Response(content=data, media_type=EXR_MEDIA_TYPE, headers=headers)
+
+
+# -- the streams
+def _wait(svc: Service, job_id: str, after: int) -> Callable[[], list[Event]]:
+    return lambda: svc.jobs.wait(job_id, after, WAIT_S)
+
+
+async def _wait_for_news(svc: Service, job_id: str, after: int) -> list[Event]:
+    """Events after ``after``, waited for on the streams' own threads (maybe none)."""
+    return await anyio.to_thread.run_sync(
+        _wait(svc, job_id, after), abandon_on_cancel=True, limiter=svc.stream_limiter
+    )
+
+
+def _accepts_multipart(accept: str | None) -> bool:
+    for item in (accept or "").split(","):
+        media, _, params = item.strip().partition(";")
+        if media.strip().lower() != MULTIPART_MIXED:
+            continue
+        q = re.search(r"(?:^|;)\s*q\s*=\s*([0-9.]+)", params)
+        try:
+            if q is None or float(q.group(1)) > 0:
+                return True
+        except ValueError:
+            return True
+    return False
+
+
+def _part(headers: dict[str, str], body: bytes, boundary: str) -> bytes:
+    head = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+    return f"--{boundary}\r\n{head}\r\n".encode("ascii") + body + b"\r\n"
+
+
+async def _frame_parts(
+    request: Request, svc: Service, job_id: str, boundary: str
+) -> AsyncIterator[bytes]:
+    sent: set[int] = set()
+    cursor = 0
+    state: str = "deleted"
+    view: JobView | None = None
+    while True:
+        # the event cursor first, then the job: a change after the look is an event after it
+        try:
+            done = await _call(svc.jobs.events, job_id, cursor)
+            if done:
+                cursor = done[-1].id
+            view = await _call(svc.jobs.get, job_id)
+        except JobNotFound:
+            break
+        for f in view.frames:
+            if f.state is not FrameState.done or f.frame in sent:
+                continue
+            try:
+                path = await _call(svc.jobs.frame_path, job_id, f.frame)
+                data = await _call(path.read_bytes)
+            except (FrameNotReady, FrameNotFound, FileNotFoundError):
+                continue  # changed under us: the next look says how
+            except JobNotFound:
+                break
+            sent.add(f.frame)
+            yield _part(
+                {
+                    "Content-Type": EXR_MEDIA_TYPE,
+                    "Content-ID": f"<frame-{f.frame}>",
+                    "X-Isomarch-Frame": str(f.frame),
+                    "ETag": _etag(data),
+                    "Content-Length": str(len(data)),
+                    "Content-Transfer-Encoding": "binary",
+                },
+                data,
+                boundary,
+            )
+        if view.state in TERMINAL and all(
+            f.frame in sent for f in view.frames if f.state is FrameState.done
+        ):
+            state = view.state.value
+            break
+        if await request.is_disconnected():
+            return
+        try:
+            news = await _wait_for_news(svc, job_id, cursor)
+        except JobNotFound:
+            break
+        if news:
+            cursor = news[-1].id
+    summary = {
+        "job_id": job_id,
+        "state": state,
+        "frames_sent": sorted(sent),
+        "not_sent": [
+            {"frame": f.frame, "state": f.state.value, "error": f.error}
+            for f in (view.frames if view is not None else [])
+            if f.frame not in sent
+        ],
+    }
+    body = json.dumps(summary, separators=(",", ":")).encode()
+    yield _part(
+        {
+            "Content-Type": "application/json",
+            "Content-ID": "<summary>",
+            "Content-Length": str(len(body)),
+        },
+        body,
+        boundary,
+    )
+    yield f"--{boundary}--\r\n".encode("ascii")
+
+
+@router.get(
+    "/jobs/{job_id}/frames",
+    operation_id="streamJobFrames",
+    summary="Every frame of a job as a multipart/mixed stream, as they finish",
+    response_class=StreamingResponse,
+    responses=STREAM_FRAMES_RESPONSES,
+)
+async def stream_job_frames(
+    job_id: JobId,
+    request: Request,
+    svc: ServiceDep,
+) -> StreamingResponse:
+    await _get(svc, job_id, frames=False)
+    if not _accepts_multipart(request.headers.get("accept")):
+        raise ApiError(
+            406,
+            "not_acceptable",
+            "this resource is a multipart/mixed stream of EXR parts: send "
+            "'Accept: multipart/mixed' (each frame alone is at /v1/jobs/{job_id}/frames/{n})",
+            field="Accept",
+        )
+    boundary = "isomarch-" + secrets.token_hex(16)
+    return StreamingResponse(
+        _frame_parts(request, svc, job_id, boundary),
+        media_type=f'{MULTIPART_MIXED}; boundary="{boundary}"',
+        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+    )
+
+
+def _sse(ev: Event) -> dict[str, str]:
+    data = {**ev.data, "job_id": ev.job_id, "at": ev.at}
+    return {"id": str(ev.id), "event": ev.type, "data": json.dumps(data, default=str)}
+
+
+async def _event_stream(svc: Service, job_id: str, after: int) -> AsyncIterator[dict[str, str]]:
+    try:
+        news = await _call(svc.jobs.events, job_id, after)
+        while True:
+            for ev in news:
+                yield _sse(ev)
+                after = ev.id
+            # Every state change appends an event in the same transaction: a terminal job
+            # with nothing after the cursor has had its terminal event sent.
+            view = await _call(lambda: svc.jobs.get(job_id, frames=False))
+            if view.state in TERMINAL:
+                news = await _call(svc.jobs.events, job_id, after)
+                if not news:
+                    return
+                continue
+            news = await _wait_for_news(svc, job_id, after)
+    except JobNotFound:
+        return  # deleted meanwhile: its log is gone
+
+
+@router.get(
+    "/jobs/{job_id}/events",
+    operation_id="streamJobEvents",
+    summary="The job's event log as Server-Sent Events, until the job is terminal",
+    response_class=EventSourceResponse,
+    responses=STREAM_EVENTS_RESPONSES,
+)
+async def stream_job_events(
+    job_id: JobId,
+    svc: ServiceDep,
+    last_event_id: Annotated[
+        int | None,
+        Header(
+            alias="Last-Event-ID",
+            ge=0,
+            le=2**62,
+            description="resume after this event (what an EventSource sends on reconnect)",
+        ),
+    ] = None,
+) -> EventSourceResponse:
+    await _get(svc, job_id, frames=False)
+    return EventSourceResponse(
+        _event_stream(svc, job_id, last_event_id or 0),
+        ping=PING_S,
+        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+    )
+
+
+@router.post(
+    "/jobs/{job_id}/cancel",
+    operation_id="cancelJob",
+    summary="Cancel a job: queued frames now, running ones at their next cancel poll",
+    response_model=Job,
+    status_code=202,
+    responses=CANCEL_RESPONSES,
+)
+async def cancel_job(job_id: JobId, response: Response, svc: ServiceDep) -> Job:
+    view = await _get(svc, job_id, frames=False)
+    if view.state in TERMINAL:
+        response.status_code = 200
+        return job_resource(await _get(svc, job_id))
+    try:
+        return job_resource(await _call(svc.jobs.cancel, job_id))
+    except JobNotFound:
+        raise _not_found(job_id) from None
+
+
+@router.post(
+    "/jobs/{job_id}/retry",
+    operation_id="retryJob",
+    summary="Queue a job's failed and canceled frames again",
+    response_model=Job,
+    status_code=202,
+    responses=RETRY_RESPONSES,
+)
+async def retry_job(job_id: JobId, svc: ServiceDep) -> Job:
+    _check_id(job_id)
+    try:
+        return job_resource(await _call(svc.jobs.retry, job_id))
+    except JobNotFound:
+        raise _not_found(job_id) from None
+    except JobConflict:
+        raise ApiError(
+            409, "conflict", f"job {job_id!r} has no failed or canceled frame to retry"
+        ) from None
+
+
+@router.delete(
+    "/jobs/{job_id}",
+    operation_id="deleteJob",
+    summary="Cancel a job and remove it, its events and its frames",
+    status_code=204,
+    response_class=Response,
+    responses=DELETE_RESPONSES,
+)
+async def delete_job(job_id: JobId, svc: ServiceDep) -> Response:
+    _check_id(job_id)
+    try:
+        await _call(svc.jobs.delete, job_id)
+    except JobNotFound:
+        raise _not_found(job_id) from None
+    return Response(status_code=204)
