@@ -7,10 +7,10 @@ only a small look-ahead in the backend so priority holds for jobs submitted late
 an event to the job's event log in the same transaction as each change (the SSE stream replays
 that log). On start it requeues frames that were running when the service stopped.
 
-Each task handed to the backend has an attempt number, one more than the frame's last (kept in
-the store, so it never repeats, across restarts too); a report is applied only if it is about
-the frame's current attempt, so a worker presumed dead that comes back, or a task revoked too
-late, changes nothing.
+Each task handed to the backend has an attempt number, greater than any the frame had before
+(kept in the store, so it never repeats, across restarts too; a retry skips one, so tasks of
+before the retry are all stale); a report is applied only if it is about the frame's current
+attempt, so a worker presumed dead that comes back, or a task revoked too late, changes nothing.
 
 Events (``Event.type``, ``Event.data``):
 
@@ -37,7 +37,7 @@ import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -320,7 +320,10 @@ class JobManager:
                 self._store.update_job(job_id, cancel_requested=0)
                 for row in rows:
                     new = apply(row.status, "retry", max_failures=self.max_failures)
-                    self._store.put_frame(job_id, row.frame, new, finished_at=None)
+                    # skipping an attempt number makes any report of a task of before stale
+                    self._store.put_frame(
+                        job_id, row.frame, new, finished_at=None, dispatches=row.dispatches + 1
+                    )
                     self._event(
                         job_id, "frame.queued", {"frame": row.frame, "reason": "retry"}, now
                     )
@@ -367,6 +370,8 @@ class JobManager:
         when called; an empty list if it is deleted (or the manager stops) while waiting."""
         deadline = time.monotonic() + timeout
         with self._changed:
+            if self._closed:
+                return []
             first = True
             while True:
                 if not first and (self._closed or self._store.job(job_id) is None):
@@ -555,7 +560,10 @@ class JobManager:
             if row is None:
                 log.info("report %s %s for a deleted job dropped", task_key, report.kind)
                 if report.kind == "done":
-                    (self.storage_root / frame_output(*key)).unlink(missing_ok=True)
+                    out = self.storage_root / frame_output(*key)
+                    out.unlink(missing_ok=True)
+                    with suppress(OSError):
+                        out.parent.rmdir()
                 return
             if report.attempt != row.dispatches:
                 log.warning(
@@ -579,10 +587,16 @@ class JobManager:
     def _apply_report(self, row: FrameRow, r: FrameReport) -> None:
         job = self._job(row.job_id)
         now = self.clock()
+        key = (r.job_id, r.frame)
         status = row.status
+        if r.kind == "canceled" and status.state is FrameState.queued:
+            # the task stopped before it started: the frame goes out again as a new attempt
+            log.info("task %s/%d/%d canceled before it started", *key, r.attempt)
+            self._dispatched.pop(key, None)
+            return
         started: FrameStatus | None = None
         if r.kind == "started" or status.state is FrameState.queued:
-            # a final report without its 'started' (a backend that lost it) implies the start
+            # a result without its 'started' (a backend that lost it) implies the start
             started = status = apply(status, "start", max_failures=self.max_failures)
         final: FrameStatus | None = None
         if r.kind != "started":
@@ -601,7 +615,6 @@ class JobManager:
                     self._store.update_job(job.id, started_at=now)
             if final is not None:
                 self._finish(job.id, final, r, data, now)
-        key = (r.job_id, r.frame)
         if started is not None:
             task = self._dispatched.pop(key, None)
             self._running[key] = task.key if task else f"{r.job_id}/{r.frame}/{r.attempt}"

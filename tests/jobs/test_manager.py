@@ -516,3 +516,46 @@ def test_make_manager_takes_the_farm_backend_from_its_module(
         assert isinstance(m.backend, RQBackend) and made == [settings]
     finally:
         m.stop()
+
+
+def test_a_task_of_before_a_retry_cannot_touch_the_retried_frame(managers) -> None:
+    backend = ManualBackend(revoke_result=False)  # the worker had already taken the task
+    m = managers(backend=backend, max_failures=1)
+    view, _ = m.submit(positions_job([0.0]))
+    until(lambda: len(backend.tasks) == 1)
+    old = backend.task(0)
+    m.cancel(view.id)
+    assert old.key in backend.revoked
+    m.retry(view.id)
+    until(lambda: len(backend.tasks) == 2)
+    new = backend.task(0)
+    assert new.attempt > old.attempt + 1  # the retry skipped a number
+    backend.send(old, "started")  # the old worker, late
+    backend.send(old, "canceled")
+    assert m.get(view.id).frames[0].state is FrameState.queued
+    backend.send(new, "started")
+    backend.send(new, "done", stats={"bytes": 3})
+    assert m.get(view.id).state is JobState.done
+
+
+def test_a_task_canceled_before_it_started_is_dispatched_again(managers) -> None:
+    backend = ManualBackend()
+    m = managers(backend=backend)
+    view, _ = m.submit(positions_job([0.0]))
+    until(lambda: len(backend.tasks) == 1)
+    backend.send(backend.task(0), "canceled")
+    until(lambda: len(backend.tasks) == 2)
+    assert backend.task(0).attempt == 2
+    frame = m.get(view.id).frames[0]
+    assert frame.state is FrameState.queued and frame.attempts == 0
+
+
+def test_a_failure_reported_without_its_start_counts(managers) -> None:
+    backend = ManualBackend()
+    m = managers(backend=backend, max_failures=1)
+    view, _ = m.submit(positions_job([0.0]))
+    until(lambda: len(backend.tasks) == 1)
+    backend.send(backend.task(0), "failed", error="bad task")
+    job = m.get(view.id)
+    assert job.state is JobState.failed
+    assert (job.frames[0].attempts, job.frames[0].error) == (1, "bad task")
