@@ -414,10 +414,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/Error'
         '422':
-          description: 'The document is invalid, or one frame''s scene is invalid or over a render limit.
-            For a frame, field is ''frames.<k>.<field of the scene>'' (e.g. frames.17.camera.width) and
-            the message starts with ''frame <k>: ''; more frames than max_job_frames is refused with that
-            limit and setting.'
+          description: 'The document (or the Idempotency-Key) is invalid, or one frame''s scene is invalid
+            or over a render limit. For a frame, field is ''frames.<k>.<field of the scene>'' (e.g. frames.17.camera.width)
+            and the message starts with ''frame <k>: ''; more frames than max_job_frames is refused with
+            that limit and setting.'
           content:
             application/json:
               schema:
@@ -785,7 +785,8 @@ paths:
             job is terminal (done, failed or canceled) a last part, Content-Type application/json and
             Content-ID <summary>, gives the job''s id and state, the frames sent and every frame not sent
             with its state and error; then the closing boundary. A job deleted meanwhile ends the stream
-            with state ''deleted''.'
+            with state ''deleted''; a service shutting down ends it early with the job''s state then (queued
+            or running): ask again for the rest.'
           content:
             multipart/mixed:
               schema:

@@ -29,7 +29,7 @@ from fastapi import APIRouter, Header, Path, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from pydantic import ValidationError
 from python_multipart.multipart import parse_options_header
-from sse_starlette.sse import EventSourceResponse
+from sse_starlette.sse import AppStatus, EventSourceResponse
 
 from ..jobs.manager import (
     Event,
@@ -70,8 +70,8 @@ TERMINAL = frozenset({JobState.done, JobState.failed, JobState.canceled})
 _JOB_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 #: longest blocking wait of a stream's thread for news (it loops; shorter means a closed
-#: connection is noticed sooner)
-WAIT_S = 5.0
+#: connection, or the server shutting down, is noticed sooner)
+WAIT_S = 1.0
 
 #: keep-alive comment interval of the event stream
 PING_S = 15.0
@@ -154,7 +154,8 @@ SUBMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
     413: _error("The job document is larger than max_body_bytes (limit and setting say so)."),
     415: _error("The Content-Type is not application/json."),
     422: _error(
-        "The document is invalid, or one frame's scene is invalid or over a render limit. For a "
+        "The document (or the Idempotency-Key) is invalid, or one frame's scene is invalid or "
+        "over a render limit. For a "
         "frame, field is 'frames.<k>.<field of the scene>' (e.g. frames.17.camera.width) and "
         "the message starts with 'frame <k>: '; more frames than max_job_frames is refused "
         "with that limit and setting."
@@ -204,7 +205,9 @@ STREAM_FRAMES_RESPONSES: dict[int | str, dict[str, Any]] = {
         "others as they finish. When the job is terminal (done, failed or canceled) a last "
         "part, Content-Type application/json and Content-ID <summary>, gives the job's id and "
         "state, the frames sent and every frame not sent with its state and error; then the "
-        "closing boundary. A job deleted meanwhile ends the stream with state 'deleted'.",
+        "closing boundary. A job deleted meanwhile ends the stream with state 'deleted'; a "
+        "service shutting down ends it early with the job's state then (queued or running): "
+        "ask again for the rest.",
         "content": {MULTIPART_MIXED: {"schema": {"type": "string", "format": "binary"}}},
     },
     401: _401,
@@ -671,6 +674,11 @@ async def _frame_parts(
             break
         if await request.is_disconnected():
             return
+        if AppStatus.should_exit:
+            # the server is shutting down (sse-starlette hooks uvicorn's exit): end the
+            # stream now, cleanly, rather than be cut off after the graceful-shutdown timeout
+            state = view.state.value
+            break
         try:
             news = await _wait_for_news(svc, job_id, cursor)
         except JobNotFound:
