@@ -11,7 +11,7 @@ printed are against a loop measured in the same run, on the same machine state.
 Every renderer is warmed up first (PoCL compiles work-group functions at first launch); each
 configuration is run ``--repeat`` times on a fresh data directory and the fastest run is kept.
 
-    .venv/bin/python bench/bench_jobs.py                 # 100 frames, 2 repeats
+    .venv/bin/python bench/bench_jobs.py                 # 100 frames, 3 repeats
     .venv/bin/python bench/bench_jobs.py --frames 20     # a smoke run
 """
 
@@ -84,6 +84,7 @@ def run_job(renderers: list[Renderer], doc: JobDocument, data: Path) -> tuple[fl
     try:
         t = time.perf_counter()
         view, _ = manager.submit(doc)
+        submit_s = time.perf_counter() - t
         after = 0
         while True:
             events = manager.wait(view.id, after, 60.0)
@@ -101,6 +102,10 @@ def run_job(renderers: list[Renderer], doc: JobDocument, data: Path) -> tuple[fl
     render_s = [f.render_s for f in job.frames if f.render_s is not None]
     workers = sorted({f.worker for f in job.frames if f.worker})
     info = {
+        "submit_s": submit_s,  # validating and storing every frame, within seconds
+        # seconds workers spent in run_task, summed: with one worker, seconds minus this is
+        # the time the queue itself took (submission, store, dispatch, reports, events)
+        "in_task_s": sum(f.total_s for f in job.frames if f.total_s is not None),
         "mean_render_s": sum(render_s) / len(render_s),
         "frames_per_worker": {w: sum(f.worker == w for f in job.frames) for w in workers},
         "program_cached_frames": sum(
@@ -116,32 +121,35 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--height", type=int, default=120)
     ap.add_argument("--resolution", type=int, default=48, help="grid cells on the longest axis")
-    ap.add_argument("--repeat", type=int, default=2, help="runs per configuration; best kept")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per configuration; best kept")
     ap.add_argument("--device", default="pocl")
     ap.add_argument("--out", type=Path, default=Path("bench/results/jobs.json"))
     args = ap.parse_args()
 
     doc = job_document(args.frames, args.width, args.height, args.resolution)
     renderers = [Renderer(device=args.device), Renderer(device=args.device)]
-    warm = Scene.model_validate(doc.frame_documents()[0])
+    docs = doc.frame_documents()
+    warm = [Scene.model_validate(docs[k]) for k in (0, len(docs) // 2, -1)]
     for r in renderers:  # builds the program and lets PoCL compile at first launch
-        r.render(warm).to_exr()
-        r.render(warm).to_exr()
+        for scene in warm + warm:
+            r.render(scene).to_exr()
 
     best: dict[str, float] = {}
     info: dict[str, dict] = {}
     for rep in range(args.repeat):
+        this: dict[str, float] = {}
         with tempfile.TemporaryDirectory(prefix="bench-jobs-") as tmp:
             root = Path(tmp)
-            s = run_loop(renderers[0], doc, root / "loop")
-            best["loop"] = min(best.get("loop", s), s)
+            this["loop"] = run_loop(renderers[0], doc, root / "loop")
             for n in (1, 2):
-                s, i = run_job(renderers[:n], doc, root / f"job{n}")
                 key = f"job_{n}_worker{'s' if n > 1 else ''}"
-                if s < best.get(key, float("inf")):
-                    best[key], info[key] = s, i
+                this[key], i = run_job(renderers[:n], doc, root / f"job{n}")
+                if this[key] < best.get(key, float("inf")):
+                    info[key] = i
+        for key, s in this.items():
+            best[key] = min(best.get(key, s), s)
         print(
-            f"run {rep + 1}/{args.repeat}: " + ", ".join(f"{k} {v:.3f} s" for k, v in best.items())
+            f"run {rep + 1}/{args.repeat}: " + ", ".join(f"{k} {v:.3f} s" for k, v in this.items())
         )
 
     loop_s = best["loop"]
@@ -170,8 +178,6 @@ def main() -> None:
         "repeat": args.repeat,
         "runs": rows,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
 
     print(
         f"\n{args.frames} frames at {args.width}x{args.height}, grid {args.resolution}, "
@@ -182,8 +188,20 @@ def main() -> None:
         print(
             f"{key:16} {row['seconds']:8.3f} {row['frames_per_s']:9.1f} {row['fps_vs_loop']:7.3f}"
         )
-    overhead = rows["job_1_worker"]["overhead_vs_loop"]
-    print(f"queue overhead, 1 worker against the loop: {overhead:+.1%}")
+    one = rows["job_1_worker"]
+    one["queue_s_per_frame"] = (one["seconds"] - one["in_task_s"]) / args.frames
+    overhead = one["overhead_vs_loop"]
+    print(
+        f"queue overhead, 1 worker against the loop: {overhead:+.1%} (of which submission, "
+        f"every frame validated and stored: {rows['job_1_worker']['submit_s']:.3f} s)"
+    )
+    print(
+        f"time outside rendering, 1 worker: {one['queue_s_per_frame'] * 1e3:.2f} ms a frame "
+        f"(the job's seconds less its frames' run_task seconds; render times vary run to run "
+        f"on shared cores, this does not)"
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
 
 
