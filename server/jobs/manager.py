@@ -90,6 +90,7 @@ class FrameView:
     error: str | None
     started_at: float | None
     finished_at: float | None
+    #: seconds the renderer took (program, grid, trace): the frame's stats['total_s']
     render_s: float | None
     worker: str | None
     bytes: int | None
