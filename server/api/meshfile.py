@@ -18,7 +18,6 @@ from ..render.mesh import MeshError, load_vertices
 
 _PLY_VERTEX_COUNT = re.compile(rb"^element[ \t]+vertex[ \t]+(\S+)[ \t]*$", re.MULTILINE)
 _MAX_HEADER = 64 * 1024
-_OBJ_TAB_VERTEX = re.compile(rb"^v\t", re.MULTILINE)
 
 
 class MeshFileError(ValueError):
@@ -54,13 +53,20 @@ def _declared_vertices(data: bytes) -> tuple[str, int]:
     return "obj", sum(1 for ln in lines if ln[:2] in (b"v ", b"v\t"))
 
 
-def _check_obj_lines(data: bytes) -> None:
-    """trimesh reads short 'v' lines leniently; a vertex needs x, y and z (w is allowed)."""
+def _obj_vertex_lines(data: bytes) -> bytes:
+    """The OBJ's 'v' lines only, each checked to have x, y and z.
+
+    Faces are ignored (FIELD.md), so they are not handed to trimesh either: a face naming a
+    vertex the file lacks must not fail an upload whose vertices are fine. trimesh reads short
+    'v' lines leniently and skips 'v<TAB>' ones; both are settled here."""
+    out = []
     for n, line in enumerate(data.replace(b"\r", b"\n").split(b"\n"), 1):
         if line[:2] in (b"v ", b"v\t"):
             k = len(line.split()) - 1
             if k not in (3, 4, 6, 7):  # x y z [w], or x y z r g b [a]: the common colour form
                 raise MeshFileError(f"OBJ line {n}: a vertex has {k} coordinates, not 3")
+            out.append(b"v " + line[2:])
+    return b"\n".join(out) + b"\n"
 
 
 def read_vertices(data: bytes, max_vertices: int) -> np.ndarray:
@@ -71,9 +77,7 @@ def read_vertices(data: bytes, max_vertices: int) -> np.ndarray:
     if count == 0:
         raise MeshFileError(f"the {file_type.upper()} file has no vertices")
     if file_type == "obj":
-        _check_obj_lines(data)
-        # trimesh skips 'v<TAB>x y z' lines; OBJ allows any blank after the keyword
-        data = _OBJ_TAB_VERTEX.sub(b"v ", data)
+        data = _obj_vertex_lines(data)
     try:
         verts = load_vertices(data, file_type, max_vertices=max_vertices)
     except MeshError as exc:

@@ -41,7 +41,10 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     proc = subprocess.Popen(
         [str(SERVER), "serve", "--host", "127.0.0.1", "--port", str(port),
          "--settings", str(settings), "--log-level", "warning"],
-        env=_env(ISOMARCH_MAX_VERTICES="100"),
+        env=_env(
+            ISOMARCH_MAX_VERTICES="100",
+            ISOMARCH_DATA_DIR=str(tmp_path_factory.mktemp("data")),
+        ),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )
     base = f"http://127.0.0.1:{port}"
