@@ -96,6 +96,11 @@ from .render_command import render_command  # noqa: E402
 
 app.command("render")(render_command)
 
+# `isomarch-server worker --redis URL`: render farm frames taken from RQ (docs/farm.md)
+from .worker_command import worker_command  # noqa: E402
+
+app.command("worker")(worker_command)
+
 
 def main() -> None:
     app()

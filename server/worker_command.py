@@ -1,0 +1,135 @@
+"""``isomarch-server worker``: render frames of farm jobs taken from RQ on a Redis.
+
+One process holds one Renderer (one OpenCL context, its built programs) for its whole life and
+renders every frame it takes with it, so the frames of a job after the first reuse the job's
+compiled program. RQ's SimpleWorker (:func:`.jobs.farm.worker_class`) runs each job in this
+process (no fork per job, which would throw the context away). Settings come from the same
+``ISOMARCH_*`` variables and settings file as the service; the flags override them. A Redis
+that cannot be reached, a bad setting or a missing device ends the command with a message and
+a non-zero status.
+
+SIGTERM or Ctrl-C: the frame in progress is finished, then the worker exits. A worker killed
+outright (SIGKILL, a crash, a lost machine) stops renewing its frame's lease; the service
+then renders that frame again elsewhere.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from pydantic import ValidationError
+
+
+def _fail(message: str, code: int = 2) -> typer.Exit:
+    typer.echo(f"isomarch-server worker: {message}", err=True)
+    return typer.Exit(code)
+
+
+def worker_command(
+    redis_url: Annotated[
+        str | None,
+        typer.Option(
+            "--redis",
+            help="Redis of the farm, e.g. redis://host:6379/0 (default: settings redis_url)",
+        ),
+    ] = None,
+    device: Annotated[
+        str | None,
+        typer.Option(
+            help="OpenCL device (substring of platform or device name) "
+            "(default: the first of settings devices)"
+        ),
+    ] = None,
+    storage_root: Annotated[
+        Path | None,
+        typer.Option(
+            help="where frames are written: the service's storage root, as this machine "
+            "mounts it (default: settings storage_root)"
+        ),
+    ] = None,
+    queue: Annotated[str, typer.Option(help="farm queue name (one farm per name)")] = "isomarch",
+    lease_s: Annotated[
+        float | None,
+        typer.Option(
+            min=0.5,
+            help="lease this worker holds on a frame, renewed every third of it "
+            "(default: the service's frame_lease_s, sent with each frame)",
+        ),
+    ] = None,
+    burst: Annotated[
+        bool, typer.Option(help="exit when the queues are empty instead of waiting")
+    ] = False,
+    settings_file: Annotated[
+        Path | None,
+        typer.Option("--settings", help="TOML, JSON or YAML settings file, as for serve"),
+    ] = None,
+    log_level: Annotated[
+        str | None, typer.Option(help="log level (default: settings log_level)")
+    ] = None,
+) -> None:
+    """Render frames of farm jobs (RQ) until stopped."""
+    from .cli import _settings_error
+    from .jobs import farm
+    from .settings import Settings, SettingsFileError
+
+    overrides = {
+        k: v
+        for k, v in {
+            "redis_url": redis_url,
+            "storage_root": storage_root,
+            "settings_file": settings_file,
+            "log_level": log_level,
+        }.items()
+        if v is not None
+    }
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        raise _fail(_settings_error(exc)) from None
+    except SettingsFileError as exc:
+        raise _fail(str(exc)) from None
+    if not settings.redis_url:
+        raise _fail("give the farm's Redis: --redis URL (or ISOMARCH_REDIS_URL)")
+    root = settings.frames_root
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s"
+    )
+
+    try:
+        conn = farm.connect(settings.redis_url)
+    except farm.FarmUnavailable as exc:
+        raise _fail(str(exc), code=1) from None
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _fail(f"cannot use storage root {root}: {exc.strerror}", code=1) from None
+
+    from .render.engine import Renderer
+
+    selector = device or settings.devices[0]
+    try:
+        renderer = Renderer(device=selector)
+    except (ValueError, RuntimeError) as exc:
+        raise _fail(f"cannot open device {selector!r}: {exc}", code=1) from None
+
+    ctx = farm.WorkerContext(renderer=renderer, storage_root=root, connection=conn, lease_s=lease_s)
+    farm.set_worker_context(ctx)
+    keys = farm.FarmKeys(queue)
+    worker = farm.worker_class()(keys.queues, connection=conn, name=ctx.name)
+    typer.echo(
+        f"worker {ctx.name}: {renderer.device_name}; queues {', '.join(keys.queues)} on "
+        f"{farm.redacted(settings.redis_url)}; frames under {root}",
+        err=True,
+    )
+    import redis
+
+    try:
+        worker.work(burst=burst, logging_level=settings.log_level.upper())
+    except redis.RedisError as exc:
+        url = farm.redacted(settings.redis_url)
+        raise _fail(f"lost Redis at {url}: {exc}", code=1) from None
+    finally:
+        farm.set_worker_context(None)
