@@ -1,0 +1,257 @@
+"""What the farm tests share: a real redis-server, worker processes, and a small stand-in for
+the job manager that applies reports through the real state machine."""
+
+from __future__ import annotations
+
+import copy
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from isomarch.server.jobs import states
+from isomarch.server.jobs.backend import FrameReport, FrameTask, frame_output
+from isomarch.server.jobs.states import FrameState, FrameStatus
+
+from tests.render.helpers import MINIMAL
+
+REDIS_MISSING = "redis-server not installed (Debian package redis-server); farm tests skipped"
+
+
+def tiny_scene(width: int = 32, height: int = 24, resolution: int = 16) -> dict[str, Any]:
+    """The minimal 2-vertex document, small enough to render in milliseconds."""
+    doc = copy.deepcopy(MINIMAL)
+    doc["camera"].update(width=width, height=height)
+    doc["render"] = {"grid": {"resolution": resolution}}
+    return doc
+
+
+def slow_scene() -> dict[str, Any]:
+    """A frame that takes a second or two on PoCL: long enough to catch it running."""
+    return tiny_scene(width=320, height=240, resolution=96)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(pred: Callable[[], Any], timeout: float, what: str, every: float = 0.05) -> Any:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@contextmanager
+def redis_server(workdir: Path) -> Iterator[str]:
+    """A throw-away redis-server on loopback (no persistence); its URL. Always stopped."""
+    import redis
+
+    binary = shutil.which("redis-server")
+    assert binary is not None
+    port = free_port()
+    log = open(workdir / "redis.log", "wb")
+    proc = subprocess.Popen(
+        [
+            binary,
+            "--port",
+            str(port),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            "",
+            "--appendonly",
+            "no",
+            "--dir",
+            str(workdir),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    url = f"redis://127.0.0.1:{port}/0"
+    try:
+        conn = redis.Redis.from_url(url)
+
+        def up() -> bool:
+            if proc.poll() is not None:
+                raise AssertionError(f"redis-server exited: {(workdir / 'redis.log').read_text()}")
+            try:
+                return bool(conn.ping())
+            except redis.ConnectionError:
+                return False
+
+        wait_for(up, 10, "redis-server to answer")
+        conn.close()
+        yield url
+    finally:
+        stop_process(proc)
+        log.close()
+
+
+def stop_process(proc: subprocess.Popen, grace: float = 5.0) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+class Workers:
+    """``isomarch-server worker`` processes started by a test; all stopped at teardown."""
+
+    def __init__(self, url: str, root: Path, logdir: Path, queue: str = "isomarch") -> None:
+        self.url, self.root, self.logdir, self.queue = url, root, logdir, queue
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, n: int = 1, *extra: str) -> list[subprocess.Popen]:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("ISOMARCH_")}
+        env["ISOMARCH_DATA_DIR"] = str(self.logdir / "data")
+        exe = Path(sys.executable).with_name("isomarch-server")
+        started = []
+        for _ in range(n):
+            i = len(self.procs)
+            log = open(self.logdir / f"worker{i}.log", "wb")
+            proc = subprocess.Popen(
+                [
+                    str(exe),
+                    "worker",
+                    "--redis",
+                    self.url,
+                    "--storage-root",
+                    str(self.root),
+                    "--device",
+                    "pocl",
+                    "--queue",
+                    self.queue,
+                    *extra,
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+            )
+            log.close()
+            self.procs.append(proc)
+            started.append(proc)
+        return started
+
+    def logs(self) -> str:
+        return "\n".join(
+            f"--- worker{i}.log\n" + (self.logdir / f"worker{i}.log").read_text(errors="replace")
+            for i in range(len(self.procs))
+        )
+
+    def kill(self, pid: int) -> None:
+        os.kill(pid, signal.SIGKILL)
+        for p in self.procs:
+            if p.pid == pid:
+                p.wait(5)
+
+    def stop_all(self) -> None:
+        for p in self.procs:
+            stop_process(p)
+
+
+EVENT_OF = {
+    "started": "start",
+    "done": "finish",
+    "failed": "fail",
+    "canceled": "stop",
+    "lost": "lose",
+}
+
+
+@dataclass
+class MiniManager:
+    """The job manager's part that the farm needs, in a few lines: it submits one task per
+    frame, applies each report through :func:`states.apply`, drops stale and illegal ones
+    (as the real manager does), and submits a new attempt of a frame the state machine put
+    back in the queue. It stands in for JobManager to test the backend on its own."""
+
+    backend: Any
+    max_failures: int = 3
+    frames: dict[int, FrameStatus] = field(default_factory=dict)
+    tasks: dict[int, FrameTask] = field(default_factory=dict)
+    reports: list[FrameReport] = field(default_factory=list)
+    dropped: list[FrameReport] = field(default_factory=list)
+    cond: threading.Condition = field(default_factory=threading.Condition)
+
+    def run(self, job_id: str, scenes: list[dict[str, Any]], priority: int = 0) -> None:
+        self.job_id, self.scenes, self.priority = job_id, scenes, priority
+        with self.cond:
+            for k in range(len(scenes)):
+                self.frames[k] = FrameStatus()
+                self._dispatch(k)
+
+    def _dispatch(self, k: int) -> None:
+        task = FrameTask(
+            self.job_id,
+            k,
+            self.frames[k].attempts + 1,
+            self.priority,
+            self.scenes[k],
+            frame_output(self.job_id, k),
+        )
+        self.tasks[k] = task
+        self.backend.submit(task)
+
+    def report(self, r: FrameReport) -> None:
+        with self.cond:
+            self.reports.append(r)
+            if r.job_id != self.job_id or r.attempt != self.tasks[r.frame].attempt:
+                self.dropped.append(r)
+                return
+            try:
+                st = states.apply(
+                    self.frames[r.frame],
+                    EVENT_OF[r.kind],
+                    error=r.error,
+                    max_failures=self.max_failures,
+                )
+            except states.IllegalTransition:
+                self.dropped.append(r)
+                return
+            self.frames[r.frame] = st
+            if st.state is FrameState.queued and r.kind in ("failed", "lost"):
+                self._dispatch(r.frame)
+            self.cond.notify_all()
+
+    def cancel(self) -> dict[int, bool]:
+        """Cancels every frame: the queued ones are revoked, the running ones asked to stop."""
+        revoked = {}
+        with self.cond:
+            for k, st in self.frames.items():
+                if st.state in states.TERMINAL:
+                    continue
+                self.frames[k] = states.apply(st, "cancel")
+                revoked[k] = self.backend.revoke(self.tasks[k].key)
+        return revoked
+
+    def finished(self) -> bool:
+        return bool(self.frames) and all(s.state in states.TERMINAL for s in self.frames.values())
+
+    def wait(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
+        with self.cond:
+            if not self.cond.wait_for(pred, timeout):
+                raise AssertionError(
+                    f"timed out after {timeout} s waiting for {what}; frames {self.frames}, "
+                    f"reports {[(r.frame, r.attempt, r.kind, r.worker) for r in self.reports]}"
+                )
+
+    def kinds(self, frame: int) -> list[tuple[int, str]]:
+        return [(r.attempt, r.kind) for r in self.reports if r.frame == frame]

@@ -1,0 +1,422 @@
+"""Farm mode on a real redis-server: RQBackend, render_frame and ``isomarch-server worker``.
+
+The fixture starts its own redis-server on a free loopback port (no persistence) and stops it
+at the end; without the binary these tests are skipped, and ``make test`` says why. Frames are
+tiny (32x24 px, a 2-vertex scene) except where a test must catch one while it renders.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from isomarch.server.jobs import farm
+from isomarch.server.jobs.backend import FrameTask, frame_output
+from isomarch.server.jobs.farm import FarmKeys, RQBackend, WorkerContext, rq_job_id
+from isomarch.server.jobs.model import JobDocument
+from isomarch.server.jobs.states import FrameState
+from isomarch.server.render.engine import Renderer
+from isomarch.server.render.exr import decode_exr
+from isomarch.server.render.scene import Scene
+
+from tests.jobs.farm_helpers import (
+    REDIS_MISSING,
+    MiniManager,
+    Workers,
+    free_port,
+    redis_server,
+    slow_scene,
+    tiny_scene,
+    wait_for,
+)
+
+#: short enough that a killed worker's frame comes back within the test's patience
+LEASE_S = 2.0
+
+redis = pytest.importorskip("redis")
+
+
+# ------------------------------------------------------------------------------ fixtures
+@pytest.fixture(scope="module")
+def redis_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    if shutil.which("redis-server") is None:
+        pytest.skip(REDIS_MISSING)
+    with redis_server(tmp_path_factory.mktemp("redis")) as url:
+        yield url
+
+
+@pytest.fixture
+def conn(redis_url: str) -> Iterator[Any]:
+    c = redis.Redis.from_url(redis_url)
+    c.flushall()  # each test starts on an empty farm
+    yield c
+    c.close()
+
+
+@pytest.fixture
+def root(tmp_path: Path) -> Path:
+    (tmp_path / "frames").mkdir()
+    return tmp_path / "frames"
+
+
+@pytest.fixture
+def mm(redis_url: str, conn: Any) -> Iterator[MiniManager]:
+    """A started RQBackend with the stand-in manager taking its reports."""
+    backend = RQBackend(redis_url, lease_s=LEASE_S)
+    manager = MiniManager(backend)
+    backend.start(manager.report)
+    yield manager
+    backend.stop()
+
+
+@pytest.fixture
+def workers(redis_url: str, conn: Any, root: Path, tmp_path: Path) -> Iterator[Workers]:
+    w = Workers(redis_url, root, tmp_path)
+    yield w
+    w.stop_all()
+    print(w.logs())  # shown when the test failed
+
+
+@pytest.fixture
+def in_process(pocl: Renderer, conn: Any, root: Path) -> Iterator[WorkerContext]:
+    """This process as a worker: render_frame runs here, with the session's PoCL renderer."""
+    ctx = WorkerContext(renderer=pocl, storage_root=root, connection=conn, name="here-1")
+    farm.set_worker_context(ctx)
+    yield ctx
+    farm.set_worker_context(None)
+
+
+def _task(
+    frame: int = 0, scene: dict | None = None, job: str = "j1", priority: int = 0, attempt: int = 1
+) -> FrameTask:
+    return FrameTask(job, frame, attempt, priority, scene or tiny_scene(), frame_output(job, frame))
+
+
+def _reports(conn: Any, queue: str = farm.DEFAULT_QUEUE) -> list[farm.FrameReport]:
+    return [farm.report_from_json(r) for r in conn.lrange(FarmKeys(queue).reports, 0, -1)]
+
+
+class _Spy:
+    """A renderer that runs ``before`` (with the cancel hook) and then the real one."""
+
+    def __init__(self, real: Renderer, before: Any) -> None:
+        self.real, self.before, self.calls = real, before, 0
+
+    def render(self, scene: Any, cancel: Any = None) -> Any:
+        self.calls += 1
+        self.before(cancel)
+        return self.real.render(scene, cancel)
+
+
+def _exr_channels(data: bytes) -> dict[str, np.ndarray]:
+    return decode_exr(data)[1]
+
+
+def _same_image(a: bytes, b: bytes) -> bool:
+    ca, cb = _exr_channels(a), _exr_channels(b)
+    return ca.keys() == cb.keys() and all(np.array_equal(ca[k], cb[k]) for k in ca)
+
+
+# ------------------------------------------------------------------------- no redis needed
+def test_rq_job_ids_are_what_rq_accepts() -> None:
+    from rq.job import validate_job_id
+
+    assert rq_job_id("0f3a-77/12/2") == "im_0f3a-77_12_2"
+    odd = rq_job_id("a_b/1/1")  # '_' would be ambiguous: hashed
+    assert odd != rq_job_id("a/b_1/1")
+    for key in ("0f3a-77/12/2", "a_b/1/1", "x y:z/0/1"):
+        validate_job_id(rq_job_id(key))
+
+
+def test_worker_without_redis_names_the_url(tmp_path: Path) -> None:
+    url = f"redis://127.0.0.1:{free_port()}/0"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ISOMARCH_")}
+    exe = Path(sys.executable).with_name("isomarch-server")
+    proc = subprocess.run(
+        [str(exe), "worker", "--redis", url, "--storage-root", str(tmp_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 1
+    assert f"cannot reach Redis at {url}" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_render_frame_outside_a_worker_says_so() -> None:
+    with pytest.raises(RuntimeError, match="isomarch-server worker"):
+        farm.render_frame(_task().to_json())
+
+
+# ------------------------------------------------------------- worker side, in this process
+@pytest.mark.farm
+def test_render_frame_holds_a_lease_and_reports(
+    in_process: WorkerContext, conn: Any, root: Path, pocl: Renderer
+) -> None:
+    task = _task()
+    lease = FarmKeys().lease(task.key)
+    seen: dict[str, Any] = {}
+    in_process.renderer = _Spy(
+        pocl, lambda cancel: seen.update(ttl=conn.pttl(lease), owner=conn.get(lease))
+    )
+    assert farm.render_frame(task.to_json(), lease_s=LEASE_S) == "done"
+
+    assert 0 < seen["ttl"] <= LEASE_S * 1000 and seen["owner"] == b"here-1"
+    assert not conn.exists(lease)  # deleted with the final report
+    started, done = _reports(conn)
+    assert (started.kind, done.kind) == ("started", "done")
+    assert (done.job_id, done.frame, done.attempt, done.worker) == ("j1", 0, 1, "here-1")
+    data = (root / task.output).read_bytes()
+    assert done.stats["sha256"] == hashlib.sha256(data).hexdigest()
+    single = pocl.render(Scene.model_validate(task.scene)).to_exr()
+    assert _same_image(data, single)
+
+
+@pytest.mark.farm
+def test_the_lease_is_renewed_while_a_frame_renders(
+    in_process: WorkerContext, conn: Any, pocl: Renderer
+) -> None:
+    task = _task()
+    lease = FarmKeys().lease(task.key)
+    in_process.lease_s = 0.3  # the worker's --lease-s wins over the service's
+    alive = []
+
+    def slow(cancel: Any) -> None:
+        for _ in range(5):  # 1.5 s: five times the lease
+            time.sleep(0.3)
+            alive.append(bool(conn.exists(lease)))
+
+    in_process.renderer = _Spy(pocl, slow)
+    assert farm.render_frame(task.to_json(), lease_s=60) == "done"
+    assert alive == [True] * 5
+
+
+@pytest.mark.farm
+def test_a_cancel_key_stops_the_running_frame(
+    in_process: WorkerContext, conn: Any, root: Path, pocl: Renderer
+) -> None:
+    task = _task()
+    # set while the frame runs (as revoke does once a worker has it); the real renderer's
+    # cancel poll sees it and stops
+    in_process.renderer = _Spy(pocl, lambda cancel: conn.set(FarmKeys().cancel(task.key), "1"))
+    assert farm.render_frame(task.to_json(), lease_s=LEASE_S) == "canceled"
+    assert [r.kind for r in _reports(conn)] == ["started", "canceled"]
+    assert not (root / task.output).exists()
+    assert not conn.exists(FarmKeys().lease(task.key))
+
+
+@pytest.mark.farm
+def test_a_frame_revoked_on_its_way_to_the_worker_never_renders(
+    in_process: WorkerContext, conn: Any, pocl: Renderer
+) -> None:
+    task = _task()
+    conn.set(FarmKeys().cancel(task.key), "1")
+    spy = _Spy(pocl, lambda cancel: None)
+    in_process.renderer = spy
+    assert farm.render_frame(task.to_json(), lease_s=LEASE_S) == "canceled"
+    assert spy.calls == 0
+    assert [r.kind for r in _reports(conn)] == ["canceled"]
+
+
+@pytest.mark.farm
+def test_a_render_error_is_a_failed_report(in_process: WorkerContext, conn: Any) -> None:
+    task = _task(scene={"mesh": {"vertices": "not a list"}})
+    assert farm.render_frame(task.to_json(), lease_s=LEASE_S) == "failed"
+    started, failed = _reports(conn)
+    assert failed.kind == "failed" and "ValidationError" in failed.error
+    assert not conn.exists(FarmKeys().lease(task.key))
+
+
+@pytest.mark.farm
+def test_workers_take_more_urgent_frames_first(
+    in_process: WorkerContext, redis_url: str, conn: Any
+) -> None:
+    backend = RQBackend(redis_url, lease_s=LEASE_S)  # not started: reports stay in the list
+    for job, priority in (("low", -5), ("mid", 0), ("high", 5), ("mid2", 0), ("high2", 1)):
+        backend.submit(_task(job=job, priority=priority))
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    t0 = time.monotonic()
+    try:  # the worker's RQ worker, in this process, until the queues are empty
+        worker = farm.worker_class()(FarmKeys().queues, connection=conn)
+        worker.work(burst=True, logging_level="WARNING")
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    assert time.monotonic() - t0 < 15  # and it exits promptly (no 60 s pubsub wait)
+    order = [r.job_id for r in _reports(conn) if r.kind == "started"]
+    assert order == ["high", "high2", "mid", "mid2", "low"]
+    assert all(r.stats["program_cached"] for r in _reports(conn)[3::2])  # one program
+
+
+# -------------------------------------------------------------- service side, no workers
+@pytest.mark.farm
+def test_revoke_drops_a_queued_frame_and_flags_a_taken_one(redis_url: str, conn: Any) -> None:
+    from rq import Queue
+
+    backend = RQBackend(redis_url, lease_s=LEASE_S)
+    task = _task()
+    backend.submit(task)
+    assert Queue(farm.DEFAULT_QUEUE, connection=conn).job_ids == [rq_job_id(task.key)]
+    assert backend.revoke(task.key) is True
+    assert Queue(farm.DEFAULT_QUEUE, connection=conn).job_ids == []
+    assert not conn.exists(f"rq:job:{rq_job_id(task.key)}")
+    # not in any queue (a worker has it): the worker is asked to stop instead
+    assert backend.revoke("j1/1/1") is False
+    assert 0 < conn.ttl(FarmKeys().cancel("j1/1/1")) <= farm.CANCEL_TTL_S
+    assert backend.workers == 1  # none registered: still a look-ahead of one
+
+
+@pytest.mark.farm
+def test_a_lease_that_runs_out_is_a_lost_frame(mm: MiniManager, conn: Any) -> None:
+    mm.run("j1", [tiny_scene()])
+    keys, task = FarmKeys(), mm.tasks[0]
+    # what a worker does when it starts the frame, before it dies without a word
+    with conn.pipeline() as p:
+        p.set(keys.lease(task.key), "ghost-1", px=300)
+        p.rpush(keys.reports, farm.report_to_json(farm._report(task, "started", "ghost-1", None)))
+        p.execute()
+    mm.wait(lambda: mm.tasks[0].attempt == 2, 10, "a second attempt")
+    assert mm.kinds(0) == [(1, "started"), (1, "lost")]
+    assert mm.frames[0].state is FrameState.queued and mm.frames[0].failures == 1
+    lost = mm.reports[-1]
+    assert lost.worker == "ghost-1" and "ghost-1" in lost.error
+
+
+@pytest.mark.farm
+def test_a_finished_frame_is_never_taken_for_lost(mm: MiniManager, conn: Any) -> None:
+    """The final report and the lease's deletion are one transaction, so a check that finds
+    the lease gone finds the report too; checked here at a frantic rate."""
+    mm.backend.tick_s = 0.005
+    mm.run("j1", [tiny_scene()] * 40)
+    keys = FarmKeys()
+    for task in list(mm.tasks.values()):
+        with conn.pipeline() as p:
+            p.set(keys.lease(task.key), "w-1", px=60_000)
+            p.rpush(keys.reports, farm.report_to_json(farm._report(task, "started", "w-1", None)))
+            p.execute()
+        time.sleep(0.01)
+        with conn.pipeline() as p:
+            p.rpush(keys.reports, farm.report_to_json(farm._report(task, "done", "w-1", None)))
+            p.delete(keys.lease(task.key))
+            p.execute()
+    mm.wait(mm.finished, 10, "every frame done")
+    assert all(s.state is FrameState.done for s in mm.frames.values())
+    assert not [r for r in mm.reports if r.kind == "lost"]
+
+
+@pytest.mark.farm
+def test_a_frame_whose_rq_job_vanished_unstarted_is_lost(mm: MiniManager, conn: Any) -> None:
+    from rq import Queue
+
+    mm.run("j1", [tiny_scene()])
+    job_id = rq_job_id(mm.tasks[0].key)
+    # a worker took it off the queue and died before it said anything; its record is gone
+    Queue(farm.DEFAULT_QUEUE, connection=conn).remove(job_id)
+    conn.delete(f"rq:job:{job_id}")
+    mm.wait(lambda: mm.tasks[0].attempt == 2, 10, "a second attempt")
+    assert mm.kinds(0) == [(1, "started"), (1, "lost")]
+    assert Queue(farm.DEFAULT_QUEUE, connection=conn).job_ids == [rq_job_id(mm.tasks[0].key)]
+
+
+# ----------------------------------------------------------- real worker processes
+def _frames(n: int, scene: dict[str, Any]) -> list[dict[str, Any]]:
+    doc = JobDocument.model_validate(
+        {
+            "scene": scene,
+            "animate": {
+                "count": n,
+                "tracks": [
+                    {"path": "/camera/position", "from": [-1.0, 0.0, 4.0], "to": [1.0, 0.5, 4.0]},
+                ],
+            },
+        }
+    )
+    return doc.frame_documents()
+
+
+@pytest.mark.farm
+def test_two_workers_render_a_job(
+    mm: MiniManager, workers: Workers, root: Path, pocl: Renderer, redis_url: str
+) -> None:
+    workers.start(2)
+    scenes = _frames(8, tiny_scene())
+    mm.run("anim", scenes)
+    mm.wait(mm.finished, 45, "the job to finish")
+
+    assert all(s.state is FrameState.done and s.attempts == 1 for s in mm.frames.values())
+    assert not mm.dropped and not [r for r in mm.reports if r.kind == "lost"]
+    for k, doc in enumerate(scenes):
+        data = (root / frame_output("anim", k)).read_bytes()
+        assert _same_image(data, pocl.render(Scene.model_validate(doc)).to_exr()), k
+    # one Renderer per worker for its life: only a worker's first frame builds the program
+    done = [r for r in mm.reports if r.kind == "done"]
+    by_worker: dict[str, list[bool]] = {}
+    for r in sorted(done, key=lambda r: r.at):
+        by_worker.setdefault(r.worker, []).append(r.stats["program_cached"])
+    assert all(cached[1:] == [True] * (len(cached) - 1) for cached in by_worker.values())
+    assert set(by_worker) <= {f"{os.uname().nodename}-{p.pid}" for p in workers.procs}
+    assert RQBackend(redis_url).workers == 2
+
+
+@pytest.mark.farm
+def test_cancel_drops_queued_frames_and_stops_the_running_one(
+    mm: MiniManager, workers: Workers, root: Path, conn: Any
+) -> None:
+    (proc,) = workers.start(1)
+    mm.run("c", [slow_scene()] * 4)
+    keys = FarmKeys()
+    wait_for(lambda: conn.exists(keys.lease(mm.tasks[0].key)), 30, "frame 0 to start")
+    t0 = time.monotonic()
+    assert mm.cancel() == {0: False, 1: True, 2: True, 3: True}
+    mm.wait(lambda: mm.frames[0].state is FrameState.canceled, 10, "frame 0 to stop")
+    assert time.monotonic() - t0 < 5  # stopped mid-frame, not at its end
+
+    time.sleep(1.0)  # time for a wrongly kept frame to be taken
+    assert all(s.state is FrameState.canceled for s in mm.frames.values())
+    assert [(r.frame, r.kind) for r in mm.reports] == [(0, "started"), (0, "canceled")]
+    assert not list(root.rglob("*.exr"))
+    assert not any(conn.llen(f"rq:queue:{q}") for q in keys.queues)
+    assert proc.poll() is None  # the worker goes on
+
+
+@pytest.mark.farm
+def test_a_killed_worker_s_frame_is_rendered_by_the_other(
+    mm: MiniManager, workers: Workers, root: Path, conn: Any
+) -> None:
+    procs = workers.start(2)
+    wait_for(lambda: RQBackend(workers.url).workers == 2, 30, "both workers to register")
+    mm.run("k", [slow_scene()] * 3)
+    keys = FarmKeys()
+    lease = wait_for(
+        lambda: next((k for k in conn.scan_iter(keys.lease("*"))), None), 30, "a frame to start"
+    )
+    victim = conn.get(lease).decode()
+    pid = int(victim.rsplit("-", 1)[1])
+    assert pid in {p.pid for p in procs}
+    workers.kill(pid)
+    t_kill = time.time()
+    frame = int(lease.decode().rsplit("/", 2)[1])
+
+    mm.wait(mm.finished, 60, "the job to finish")
+    assert all(s.state is FrameState.done for s in mm.frames.values())
+    for k in range(3):
+        _, channels = decode_exr((root / frame_output("k", k)).read_bytes())
+        assert channels["A"].shape == (240, 320) and channels["A"].max() == 1.0
+    kinds = mm.kinds(frame)
+    assert kinds[:2] == [(1, "started"), (1, "lost")] and kinds[-1] == (2, "done")
+    again = [r for r in mm.reports if r.frame == frame and r.attempt == 2]
+    assert all(r.worker != victim for r in again)
+    assert mm.frames[frame].attempts == 2 and mm.frames[frame].failures == 1
+    lost_at = next(r.at for r in mm.reports if r.kind == "lost")
+    assert lost_at - t_kill < LEASE_S + 1.5  # found by its lease, not by RQ's own timeouts
