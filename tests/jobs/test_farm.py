@@ -11,6 +11,7 @@ import hashlib
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -23,12 +24,14 @@ import pytest
 from isomarch.server.jobs import farm
 from isomarch.server.jobs.backend import FrameTask, frame_output
 from isomarch.server.jobs.farm import FarmKeys, RQBackend, WorkerContext, rq_job_id
+from isomarch.server.jobs.manager import JobManager
 from isomarch.server.jobs.model import JobDocument
-from isomarch.server.jobs.states import FrameState
+from isomarch.server.jobs.states import FrameState, JobState
 from isomarch.server.render.engine import Renderer
 from isomarch.server.render.exr import decode_exr
 from isomarch.server.render.scene import Scene
 
+from tests.jobs.conftest import run_to_end
 from tests.jobs.farm_helpers import (
     REDIS_MISSING,
     MiniManager,
@@ -43,14 +46,16 @@ from tests.jobs.farm_helpers import (
 #: short enough that a killed worker's frame comes back within the test's patience
 LEASE_S = 2.0
 
+if shutil.which("redis-server") is None:
+    # one line in the summary of `make test` (-ra), rather than one per test
+    pytest.skip(REDIS_MISSING, allow_module_level=True)
 redis = pytest.importorskip("redis")
+pytestmark = pytest.mark.farm
 
 
 # ------------------------------------------------------------------------------ fixtures
 @pytest.fixture(scope="module")
 def redis_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    if shutil.which("redis-server") is None:
-        pytest.skip(REDIS_MISSING)
     with redis_server(tmp_path_factory.mktemp("redis")) as url:
         yield url
 
@@ -160,7 +165,6 @@ def test_render_frame_outside_a_worker_says_so() -> None:
 
 
 # ------------------------------------------------------------- worker side, in this process
-@pytest.mark.farm
 def test_render_frame_holds_a_lease_and_reports(
     in_process: WorkerContext, conn: Any, root: Path, pocl: Renderer
 ) -> None:
@@ -183,7 +187,6 @@ def test_render_frame_holds_a_lease_and_reports(
     assert _same_image(data, single)
 
 
-@pytest.mark.farm
 def test_the_lease_is_renewed_while_a_frame_renders(
     in_process: WorkerContext, conn: Any, pocl: Renderer
 ) -> None:
@@ -202,7 +205,6 @@ def test_the_lease_is_renewed_while_a_frame_renders(
     assert alive == [True] * 5
 
 
-@pytest.mark.farm
 def test_a_cancel_key_stops_the_running_frame(
     in_process: WorkerContext, conn: Any, root: Path, pocl: Renderer
 ) -> None:
@@ -216,7 +218,6 @@ def test_a_cancel_key_stops_the_running_frame(
     assert not conn.exists(FarmKeys().lease(task.key))
 
 
-@pytest.mark.farm
 def test_a_frame_revoked_on_its_way_to_the_worker_never_renders(
     in_process: WorkerContext, conn: Any, pocl: Renderer
 ) -> None:
@@ -229,7 +230,6 @@ def test_a_frame_revoked_on_its_way_to_the_worker_never_renders(
     assert [r.kind for r in _reports(conn)] == ["canceled"]
 
 
-@pytest.mark.farm
 def test_a_render_error_is_a_failed_report(in_process: WorkerContext, conn: Any) -> None:
     task = _task(scene={"mesh": {"vertices": "not a list"}})
     assert farm.render_frame(task.to_json(), lease_s=LEASE_S) == "failed"
@@ -238,7 +238,6 @@ def test_a_render_error_is_a_failed_report(in_process: WorkerContext, conn: Any)
     assert not conn.exists(FarmKeys().lease(task.key))
 
 
-@pytest.mark.farm
 def test_workers_take_more_urgent_frames_first(
     in_process: WorkerContext, redis_url: str, conn: Any
 ) -> None:
@@ -260,7 +259,6 @@ def test_workers_take_more_urgent_frames_first(
 
 
 # -------------------------------------------------------------- service side, no workers
-@pytest.mark.farm
 def test_revoke_drops_a_queued_frame_and_flags_a_taken_one(redis_url: str, conn: Any) -> None:
     from rq import Queue
 
@@ -277,7 +275,6 @@ def test_revoke_drops_a_queued_frame_and_flags_a_taken_one(redis_url: str, conn:
     assert backend.workers == 1  # none registered: still a look-ahead of one
 
 
-@pytest.mark.farm
 def test_a_lease_that_runs_out_is_a_lost_frame(mm: MiniManager, conn: Any) -> None:
     mm.run("j1", [tiny_scene()])
     keys, task = FarmKeys(), mm.tasks[0]
@@ -293,7 +290,6 @@ def test_a_lease_that_runs_out_is_a_lost_frame(mm: MiniManager, conn: Any) -> No
     assert lost.worker == "ghost-1" and "ghost-1" in lost.error
 
 
-@pytest.mark.farm
 def test_a_finished_frame_is_never_taken_for_lost(mm: MiniManager, conn: Any) -> None:
     """The final report and the lease's deletion are one transaction, so a check that finds
     the lease gone finds the report too; checked here at a frantic rate."""
@@ -315,7 +311,6 @@ def test_a_finished_frame_is_never_taken_for_lost(mm: MiniManager, conn: Any) ->
     assert not [r for r in mm.reports if r.kind == "lost"]
 
 
-@pytest.mark.farm
 def test_a_frame_whose_rq_job_vanished_unstarted_is_lost(mm: MiniManager, conn: Any) -> None:
     from rq import Queue
 
@@ -329,78 +324,95 @@ def test_a_frame_whose_rq_job_vanished_unstarted_is_lost(mm: MiniManager, conn: 
     assert Queue(farm.DEFAULT_QUEUE, connection=conn).job_ids == [rq_job_id(mm.tasks[0].key)]
 
 
-# ----------------------------------------------------------- real worker processes
-def _frames(n: int, scene: dict[str, Any]) -> list[dict[str, Any]]:
-    doc = JobDocument.model_validate(
+# ------------------------------------------- real worker processes, behind the JobManager
+@pytest.fixture
+def farm_manager(redis_url: str, conn: Any, root: Path, tmp_path: Path) -> Iterator[JobManager]:
+    """The service side of a farm: A's JobManager on an RQBackend (the wiring's pair)."""
+    m = JobManager(tmp_path / "jobs.sqlite3", root, RQBackend(redis_url, lease_s=LEASE_S))
+    m.start()
+    yield m
+    m.stop()
+
+
+def _animation(n: int, base: dict[str, Any]) -> JobDocument:
+    return JobDocument.model_validate(
         {
-            "scene": scene,
+            "scene": base,
             "animate": {
                 "count": n,
                 "tracks": [
-                    {"path": "/camera/position", "from": [-1.0, 0.0, 4.0], "to": [1.0, 0.5, 4.0]},
+                    {"path": "/camera/position", "from": [-1.0, 0.0, 4.0], "to": [1.0, 0.5, 4.0]}
                 ],
             },
         }
     )
-    return doc.frame_documents()
 
 
-@pytest.mark.farm
+def _worker_names(workers: Workers) -> set[str]:
+    return {f"{socket.gethostname()}-{p.pid}" for p in workers.procs}
+
+
 def test_two_workers_render_a_job(
-    mm: MiniManager, workers: Workers, root: Path, pocl: Renderer, redis_url: str
+    farm_manager: JobManager, workers: Workers, pocl: Renderer, redis_url: str
 ) -> None:
     workers.start(2)
-    scenes = _frames(8, tiny_scene())
-    mm.run("anim", scenes)
-    mm.wait(mm.finished, 45, "the job to finish")
+    doc = _animation(8, tiny_scene())
+    view, _ = farm_manager.submit(doc)
+    events = run_to_end(farm_manager, view.id, timeout=45)
 
-    assert all(s.state is FrameState.done and s.attempts == 1 for s in mm.frames.values())
-    assert not mm.dropped and not [r for r in mm.reports if r.kind == "lost"]
-    for k, doc in enumerate(scenes):
-        data = (root / frame_output("anim", k)).read_bytes()
-        assert _same_image(data, pocl.render(Scene.model_validate(doc)).to_exr()), k
+    job = farm_manager.get(view.id)
+    assert job.state is JobState.done, job
+    assert all(f.attempts == 1 and f.failures == 0 for f in job.frames)
+    assert not [e for e in events if e.type == "frame.failed"]
+    for k, scene_doc in enumerate(doc.frame_documents()):
+        data = farm_manager.frame_path(view.id, k).read_bytes()
+        assert _same_image(data, pocl.render(Scene.model_validate(scene_doc)).to_exr()), k
+        assert job.frames[k].sha256 == hashlib.sha256(data).hexdigest()
     # one Renderer per worker for its life: only a worker's first frame builds the program
-    done = [r for r in mm.reports if r.kind == "done"]
     by_worker: dict[str, list[bool]] = {}
-    for r in sorted(done, key=lambda r: r.at):
-        by_worker.setdefault(r.worker, []).append(r.stats["program_cached"])
+    for f in sorted(job.frames, key=lambda f: f.started_at or 0):
+        by_worker.setdefault(f.worker or "", []).append(f.stats["program_cached"])
+    assert set(by_worker) <= _worker_names(workers)
     assert all(cached[1:] == [True] * (len(cached) - 1) for cached in by_worker.values())
-    assert set(by_worker) <= {f"{os.uname().nodename}-{p.pid}" for p in workers.procs}
     assert RQBackend(redis_url).workers == 2
 
 
-@pytest.mark.farm
 def test_cancel_drops_queued_frames_and_stops_the_running_one(
-    mm: MiniManager, workers: Workers, root: Path, conn: Any
+    farm_manager: JobManager, workers: Workers, root: Path, conn: Any
 ) -> None:
     (proc,) = workers.start(1)
-    mm.run("c", [slow_scene()] * 4)
     keys = FarmKeys()
-    wait_for(lambda: conn.exists(keys.lease(mm.tasks[0].key)), 30, "frame 0 to start")
+    view, _ = farm_manager.submit(_animation(4, slow_scene()))
+    wait_for(lambda: list(conn.scan_iter(keys.lease("*"))), 30, "a frame to start")
+    assert [f.frame for f in farm_manager.get(view.id).frames if f.state == "running"] == [0]
     t0 = time.monotonic()
-    assert mm.cancel() == {0: False, 1: True, 2: True, 3: True}
-    mm.wait(lambda: mm.frames[0].state is FrameState.canceled, 10, "frame 0 to stop")
-    assert time.monotonic() - t0 < 5  # stopped mid-frame, not at its end
+    farm_manager.cancel(view.id)
+    events = run_to_end(farm_manager, view.id, timeout=10)
+    assert time.monotonic() - t0 < 5  # frame 0 stopped mid-frame, not at its end
 
-    time.sleep(1.0)  # time for a wrongly kept frame to be taken
-    assert all(s.state is FrameState.canceled for s in mm.frames.values())
-    assert [(r.frame, r.kind) for r in mm.reports] == [(0, "started"), (0, "canceled")]
+    time.sleep(1.0)  # time for a frame wrongly left in a queue to be taken
+    job = farm_manager.get(view.id)
+    assert job.state is JobState.canceled
+    assert all(f.state is FrameState.canceled for f in job.frames)
+    assert [e.data["frame"] for e in farm_manager.events(view.id) if e.type == "frame.started"] == [
+        0
+    ]
+    stopped = [e for e in events if e.type == "frame.canceled" and "attempt" in e.data]
+    assert [e.data["frame"] for e in stopped] == [0]  # the running one, stopped by its worker
     assert not list(root.rglob("*.exr"))
     assert not any(conn.llen(f"rq:queue:{q}") for q in keys.queues)
+    assert not list(conn.scan_iter(keys.lease("*")))
     assert proc.poll() is None  # the worker goes on
 
 
-@pytest.mark.farm
 def test_a_killed_worker_s_frame_is_rendered_by_the_other(
-    mm: MiniManager, workers: Workers, root: Path, conn: Any
+    farm_manager: JobManager, workers: Workers, conn: Any, redis_url: str
 ) -> None:
     procs = workers.start(2)
-    wait_for(lambda: RQBackend(workers.url).workers == 2, 30, "both workers to register")
-    mm.run("k", [slow_scene()] * 3)
+    wait_for(lambda: RQBackend(redis_url).workers == 2, 30, "both workers to register")
     keys = FarmKeys()
-    lease = wait_for(
-        lambda: next((k for k in conn.scan_iter(keys.lease("*"))), None), 30, "a frame to start"
-    )
+    view, _ = farm_manager.submit(_animation(3, slow_scene()))
+    lease = wait_for(lambda: next(conn.scan_iter(keys.lease("*")), None), 30, "a frame to start")
     victim = conn.get(lease).decode()
     pid = int(victim.rsplit("-", 1)[1])
     assert pid in {p.pid for p in procs}
@@ -408,15 +420,16 @@ def test_a_killed_worker_s_frame_is_rendered_by_the_other(
     t_kill = time.time()
     frame = int(lease.decode().rsplit("/", 2)[1])
 
-    mm.wait(mm.finished, 60, "the job to finish")
-    assert all(s.state is FrameState.done for s in mm.frames.values())
-    for k in range(3):
-        _, channels = decode_exr((root / frame_output("k", k)).read_bytes())
+    events = run_to_end(farm_manager, view.id, timeout=60)
+    job = farm_manager.get(view.id)
+    assert job.state is JobState.done, job
+    for f in job.frames:
+        _, channels = decode_exr(farm_manager.frame_path(view.id, f.frame).read_bytes())
         assert channels["A"].shape == (240, 320) and channels["A"].max() == 1.0
-    kinds = mm.kinds(frame)
-    assert kinds[:2] == [(1, "started"), (1, "lost")] and kinds[-1] == (2, "done")
-    again = [r for r in mm.reports if r.frame == frame and r.attempt == 2]
-    assert all(r.worker != victim for r in again)
-    assert mm.frames[frame].attempts == 2 and mm.frames[frame].failures == 1
-    lost_at = next(r.at for r in mm.reports if r.kind == "lost")
-    assert lost_at - t_kill < LEASE_S + 1.5  # found by its lease, not by RQ's own timeouts
+    again = job.frames[frame]
+    assert (again.attempts, again.failures) == (2, 1)
+    assert again.worker in _worker_names(workers) - {victim}
+    (failed,) = [e for e in events if e.type == "frame.failed"]
+    assert failed.data["frame"] == frame and failed.data["lost"] and failed.data["retry"]
+    assert victim in failed.data["error"]
+    assert failed.at - t_kill < LEASE_S + 1.5  # found by its lease, not by RQ's own timeouts
