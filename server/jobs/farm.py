@@ -117,12 +117,17 @@ def redacted(url: str) -> str:
     return parts._replace(netloc=netloc).geturl()
 
 
-def connect(url: str) -> Any:
-    """A Redis client for ``url`` that has answered a PING; :class:`FarmUnavailable` if not."""
+def connect(url: str, socket_timeout: float | None = None) -> Any:
+    """A Redis client for ``url`` that has answered a PING; :class:`FarmUnavailable` if not.
+
+    ``socket_timeout`` bounds each command (None: no bound; a worker's RQ loop blocks on the
+    queues for minutes)."""
     import redis
 
     try:
-        conn = redis.Redis.from_url(url, socket_connect_timeout=5, health_check_interval=30)
+        conn = redis.Redis.from_url(
+            url, socket_connect_timeout=5, socket_timeout=socket_timeout, health_check_interval=30
+        )
         conn.ping()
     except ValueError as exc:  # not a redis:// URL
         raise FarmUnavailable(f"bad Redis URL {redacted(url)!r}: {exc}") from None
@@ -182,7 +187,8 @@ class RQBackend:
     @property
     def connection(self) -> Any:
         if self._conn is None:
-            self._conn = connect(self.redis_url)
+            # bounded, so a Redis that hangs cannot hold the manager (its blocking pops are short)
+            self._conn = connect(self.redis_url, socket_timeout=max(30.0, 4 * self.tick_s))
         return self._conn
 
     def start(self, report: Report) -> None:

@@ -259,6 +259,18 @@ def test_workers_take_more_urgent_frames_first(
 
 
 # -------------------------------------------------------------- service side, no workers
+def test_the_wiring_builds_the_backend_from_the_settings(redis_url: str, tmp_path: Path) -> None:
+    from isomarch.server.jobs.wiring import make_backend
+    from isomarch.server.settings import Settings
+
+    settings = Settings(jobs_mode="farm", redis_url=redis_url, frame_lease_s=3.0, data_dir=tmp_path)
+    backend = make_backend(settings, [], RuntimeError)
+    assert isinstance(backend, RQBackend)
+    assert (backend.redis_url, backend.lease_s, backend.keys.queue) == (redis_url, 3.0, "isomarch")
+    backend.start(lambda r: None)
+    backend.stop()
+
+
 def test_revoke_drops_a_queued_frame_and_flags_a_taken_one(redis_url: str, conn: Any) -> None:
     from rq import Queue
 
