@@ -157,7 +157,8 @@ def _job_line(job: dict[str, Any]) -> str:
     counts = job.get("counts") or {}
     done = counts.get("done", 0)
     eta = job.get("eta_s")
-    eta_s = f", about {eta:.0f} s left" if isinstance(eta, (int, float)) else ""
+    running = job.get("state") not in TERMINAL
+    eta_s = f", about {eta:.0f} s left" if running and isinstance(eta, (int, float)) else ""
     return (
         f"{job['id']}  {job['state']:<8}  {done}/{job.get('frame_count', '?')} frames"
         f"{eta_s}  {job.get('name', '')}"

@@ -118,6 +118,7 @@ def test_submit_wait_fetch_a_job(server, tmp_path):
     assert res.exit_code == 0, res.output
     job_id = res.output.splitlines()[0].strip()
     assert "done" in res.output and "3/3 frames" in res.output
+    assert "left" not in res.output.splitlines()[-1]  # no time left on a finished job
     # the same key gives the same job
     again = run(server, "submit", str(write(tmp_path, _job(), "job.json")),
                 "--idempotency-key", "client-test-1")
