@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: run test test-slow test-all bench report report-smoke lint clean venv
+.PHONY: run test test-slow test-all bench bench-jobs report report-smoke lint clean venv
 
 venv: $(STAMP)
 
@@ -30,6 +30,10 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/bench_grid.py
+
+# a 100-frame job through the embedded queue, 1 and 2 workers, against a plain loop (issue 5)
+bench-jobs: $(STAMP)
+	$(PY) bench/bench_jobs.py
 
 # the work-precision report of every scene in bench/scenes/ (issue 3): plots, table, JSON
 report: $(STAMP)
