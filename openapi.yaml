@@ -1074,7 +1074,7 @@ paths:
     get:
       tags:
       - service
-      summary: 'Prometheus metrics: requests, render times, queue depth, errors'
+      summary: 'Prometheus metrics: requests, render times, queue depth, errors, job frames'
       operationId: fetchMetrics
       responses:
         '200':

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import anyio
 from fastapi import APIRouter, Response
 
 from .deps import ServiceDep
@@ -14,7 +15,7 @@ router = APIRouter(tags=["service"], dependencies=[Authorized])
 @router.get(
     "/metrics",
     operation_id="fetchMetrics",
-    summary="Prometheus metrics: requests, render times, queue depth, errors",
+    summary="Prometheus metrics: requests, render times, queue depth, errors, job frames",
     response_class=Response,
     responses={
         200: {
@@ -26,4 +27,10 @@ router = APIRouter(tags=["service"], dependencies=[Authorized])
     },
 )
 async def fetch_metrics(svc: ServiceDep) -> Response:
-    return Response(svc.metrics.exposition(), media_type=svc.metrics.content_type)
+    m = svc.metrics
+    # job gauges are read from the job store when scraped, so they cannot drift from it
+    totals, workers = await anyio.to_thread.run_sync(svc.jobs.frame_totals)
+    for state, n in totals.items():
+        m.job_frames.labels(state).set(n)
+    m.job_workers.set(workers)
+    return Response(m.exposition(), media_type=m.content_type)

@@ -65,6 +65,14 @@ class Metrics:
             registry=r,
         )
 
+        self.job_frames = Gauge(
+            "isomarch_job_frames", "Frames of the stored jobs by state", ["state"], registry=r
+        )
+        self.job_workers = Gauge(
+            "isomarch_job_workers", "Frames the job backend runs at once (embedded: devices; "
+            "farm: live workers)", registry=r,
+        )
+
     def exposition(self) -> bytes:
         return generate_latest(self.registry)
 

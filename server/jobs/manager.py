@@ -347,6 +347,15 @@ class JobManager:
         log.info("job %s deleted", job_id)
 
     # ------------------------------------------------------------------ frames and events
+    def frame_totals(self) -> tuple[dict[str, int], int]:
+        """Frames of every stored job per state (zeros included), and the backend's workers
+        (what the service's metrics show)."""
+        totals = dict.fromkeys((s.value for s in FrameState), 0)
+        for counts in self._store.all_counts().values():
+            for state, n in counts.items():
+                totals[state.value] += n
+        return totals, self.backend.workers
+
     def frame_path(self, job_id: str, frame: int) -> Path:
         """The finished frame's EXR; FrameNotFound, or FrameNotReady with its state."""
         with self._lock:

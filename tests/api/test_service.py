@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 from fastapi.testclient import TestClient
 
 from .helpers import SCENE, TEST_LIMITS, api_settings, scene
@@ -40,6 +42,24 @@ def test_metrics_count_requests_renders_and_errors(make_app) -> None:
     assert "isomarch_render_queue_depth 0.0" in text
     assert "isomarch_render_capacity 9.0" in text
     assert "isomarch_corners_evaluated_total" in text
+
+
+def test_metrics_show_job_frames_from_the_store(make_app) -> None:
+    job = {"scene": SCENE, "frames": [{}, {"camera": {"position": [1, 0, 4]}}]}
+    with TestClient(make_app()) as c:
+        before = c.get("/metrics").text
+        r = c.post("/v1/jobs", json=job)
+        assert r.status_code == 201, r.text
+        url = r.headers["location"]
+        deadline = time.monotonic() + 60
+        while c.get(url).json()["state"] != "done":
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        text = c.get("/metrics").text
+    assert 'isomarch_job_frames{state="done"} 0.0' in before
+    assert 'isomarch_job_frames{state="done"} 2.0' in text
+    assert 'isomarch_job_frames{state="queued"} 0.0' in text
+    assert "isomarch_job_workers 1.0" in text
 
 
 def test_unmatched_paths_share_one_label(make_app) -> None:

@@ -21,21 +21,12 @@ from isomarch.server.jobs.manager import Event, JobManager
 from isomarch.server.jobs.model import JobDocument
 from isomarch.server.render.engine import RenderCancelled, Renderer
 
+from ..render.helpers import MINIMAL
+
 #: FIELD.md's minimal document, shrunk to 32 x 24 pixels on a 16-cell grid (a few ms a frame)
 SCENE: dict[str, Any] = {
-    "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
-    "field": {
-        "falloff": "soft",
-        "threshold": 0.3,
-        "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2},
-    },
-    "camera": {
-        "position": [0, 0, 4],
-        "look_at": [0, 0, 0],
-        "fov_y_deg": 40,
-        "width": 32,
-        "height": 24,
-    },
+    **MINIMAL,
+    "camera": {**MINIMAL["camera"], "width": 32, "height": 24},
     "render": {"grid": {"resolution": 16}},
 }
 
