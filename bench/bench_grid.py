@@ -132,7 +132,7 @@ def main() -> None:
     ap.add_argument(
         "--cap",
         type=float,
-        default=900.0,
+        default=100.0,
         help="stop the march sweep once a run takes longer (seconds)",
     )
     ap.add_argument("--out", type=Path, default=Path("bench/results/grid.json"))
