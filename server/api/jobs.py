@@ -48,7 +48,6 @@ from .deps import Service, ServiceDep
 from .errors import ApiError, validation_api_error
 from .render import EXR_MEDIA_TYPE, check_cheap_limits, check_cost_limits
 from .schemas import (
-    Error,
     FrameCounts,
     Job,
     JobFrame,
@@ -56,6 +55,8 @@ from .schemas import (
     JobList,
     JobSummary,
     JobTimings,
+    error_doc,
+    header_doc,
 )
 from .security import Authorized
 from .uploads import _declared_length, _too_large
@@ -80,24 +81,13 @@ MULTIPART_MIXED = "multipart/mixed"
 
 
 # -- documentation of the responses
-def _error(description: str, headers: dict[str, Any] | None = None) -> dict[str, Any]:
-    out: dict[str, Any] = {"model": Error, "description": description}
-    if headers:
-        out["headers"] = headers
-    return out
-
-
-def _header(description: str, type_: str = "string") -> dict[str, Any]:
-    return {"description": description, "schema": {"type": type_}}
-
-
-_401 = _error(
+_401 = error_doc(
     "The service has a token and the request does not carry it.",
-    {"WWW-Authenticate": _header("Bearer")},
+    {"WWW-Authenticate": header_doc("Bearer")},
 )
-_404_JOB = _error("No job with that id (or it was deleted).")
-_500 = _error("An unexpected error; the body carries only the request id.")
-_LOCATION = {"Location": _header("the job's URL, /v1/jobs/{job_id}")}
+_404_JOB = error_doc("No job with that id (or it was deleted).")
+_500 = error_doc("An unexpected error; the body carries only the request id.")
+_LOCATION = {"Location": header_doc("the job's URL, /v1/jobs/{job_id}")}
 
 SUBMIT_REQUEST_BODY: dict[str, Any] = {
     "required": True,
@@ -145,15 +135,15 @@ SUBMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
         "headers": _LOCATION,
     },
     201: {"model": Job, "description": "The job, queued.", "headers": _LOCATION},
-    400: _error("The body cannot be read (bad Content-Length)."),
+    400: error_doc("The body cannot be read (bad Content-Length)."),
     401: _401,
-    409: _error(
+    409: error_doc(
         "The Idempotency-Key was used before with another document (field: Idempotency-Key). "
         "A key names one submission; use a new key for a new job."
     ),
-    413: _error("The job document is larger than max_body_bytes (limit and setting say so)."),
-    415: _error("The Content-Type is not application/json."),
-    422: _error(
+    413: error_doc("The job document is larger than max_body_bytes (limit and setting say so)."),
+    415: error_doc("The Content-Type is not application/json."),
+    422: error_doc(
         "The document (or the Idempotency-Key) is invalid, or one frame's scene is invalid or "
         "over a render limit. For a "
         "frame, field is 'frames.<k>.<field of the scene>' (e.g. frames.17.camera.width) and "
@@ -163,7 +153,7 @@ SUBMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
     500: _500,
 }
 
-_422_ID = _error("job_id is not a job id (1 to 64 letters, digits, '_' or '-').")
+_422_ID = error_doc("job_id is not a job id (1 to 64 letters, digits, '_' or '-').")
 
 JOB_RESPONSES: dict[int | str, dict[str, Any]] = {
     401: _401,
@@ -177,23 +167,23 @@ FRAME_RESPONSES: dict[int | str, dict[str, Any]] = {
         "description": "The frame's OpenEXR file, as the worker wrote it.",
         "content": {EXR_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
         "headers": {
-            "ETag": _header("the SHA-256 of the file, quoted"),
-            "X-Isomarch-Frame": _header("the frame number", "integer"),
+            "ETag": header_doc("the SHA-256 of the file, quoted"),
+            "X-Isomarch-Frame": header_doc("the frame number", "integer"),
         },
     },
     304: {"description": "If-None-Match names the frame's ETag: the file has not changed."},
     401: _401,
-    404: _error("No job with that id, or the job has no frame with that number."),
-    409: _error(
+    404: error_doc("No job with that id, or the job has no frame with that number."),
+    409: error_doc(
         "The frame is not done: the message and X-Isomarch-Frame-State give its state "
         "(queued, running, failed or canceled). Retry-After is set while it is queued or "
         "running; a failed or canceled frame comes back with POST /v1/jobs/{job_id}/retry.",
         {
-            "Retry-After": _header("seconds to wait before asking again", "integer"),
-            "X-Isomarch-Frame-State": _header("the frame's state"),
+            "Retry-After": header_doc("seconds to wait before asking again", "integer"),
+            "X-Isomarch-Frame-State": header_doc("the frame's state"),
         },
     ),
-    422: _error("job_id is not a job id, or frame is not an integer."),
+    422: error_doc("job_id is not a job id, or frame is not an integer."),
     500: _500,
 }
 
@@ -212,7 +202,7 @@ STREAM_FRAMES_RESPONSES: dict[int | str, dict[str, Any]] = {
     },
     401: _401,
     404: _404_JOB,
-    406: _error(
+    406: error_doc(
         "The request does not accept multipart/mixed: send 'Accept: multipart/mixed' (each "
         "frame alone is at frames[].href of the job)."
     ),
@@ -234,7 +224,7 @@ STREAM_EVENTS_RESPONSES: dict[int | str, dict[str, Any]] = {
     },
     401: _401,
     404: _404_JOB,
-    422: _error("job_id is not a job id, or Last-Event-ID is not a non-negative integer."),
+    422: error_doc("job_id is not a job id, or Last-Event-ID is not a non-negative integer."),
     500: _500,
 }
 
@@ -253,7 +243,7 @@ RETRY_RESPONSES: dict[int | str, dict[str, Any]] = {
     202: {"model": Job, "description": "Every failed and canceled frame is queued again."},
     401: _401,
     404: _404_JOB,
-    409: _error("The job has no failed or canceled frame to retry."),
+    409: error_doc("The job has no failed or canceled frame to retry."),
     422: _422_ID,
     500: _500,
 }
@@ -491,7 +481,7 @@ async def submit_job(
     response_model=JobList,
     responses={
         401: _401,
-        422: _error("state is not a job state, or limit or offset is out of range."),
+        422: error_doc("state is not a job state, or limit or offset is out of range."),
         500: _500,
     },
 )

@@ -23,7 +23,7 @@ from .deps import Service, ServiceDep
 from .errors import ApiError, validation_api_error
 from .meshfile import MeshFileError, TooManyVertices, read_vertices
 from .pool import Deadline, QueueFull, RendererLike, RenderTimedOut
-from .schemas import Error, Limits, RenderCheck
+from .schemas import Limits, RenderCheck, error_doc, header_doc
 from .security import Authorized
 from .uploads import BodyLimits, SceneUpload, read_scene_upload
 
@@ -94,33 +94,22 @@ SCENE_REQUEST_BODY: dict[str, Any] = {
 }
 
 
-def _error(description: str, headers: dict[str, Any] | None = None) -> dict[str, Any]:
-    out: dict[str, Any] = {"model": Error, "description": description}
-    if headers:
-        out["headers"] = headers
-    return out
-
-
-def _header(description: str, type_: str = "string") -> dict[str, Any]:
-    return {"description": description, "schema": {"type": type_}}
-
-
 COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
-    400: _error("The body cannot be read (bad Content-Length, broken multipart)."),
-    401: _error(
+    400: error_doc("The body cannot be read (bad Content-Length, broken multipart)."),
+    401: error_doc(
         "The service has a token and the request does not carry it.",
-        {"WWW-Authenticate": _header("Bearer")},
+        {"WWW-Authenticate": header_doc("Bearer")},
     ),
-    413: _error(
+    413: error_doc(
         "The body, the scene part or the mesh file is over its size limit "
         "(field and limit name which)."
     ),
-    415: _error("The Content-Type is neither application/json nor multipart/form-data."),
-    422: _error(
+    415: error_doc("The Content-Type is neither application/json nor multipart/form-data."),
+    422: error_doc(
         "The scene is invalid or over a limit: field names the offending field "
         "(e.g. camera.width), limit and setting the bound."
     ),
-    500: _error("An unexpected error; the body carries only the request id."),
+    500: error_doc("An unexpected error; the body carries only the request id."),
 }
 
 RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -129,33 +118,33 @@ RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {
         "and those asked for in render.channels). Render statistics are in the headers.",
         "content": {EXR_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
         "headers": {
-            "ETag": _header("content hash of the EXR file"),
-            "X-Isomarch-Stats": _header("every render statistic, as one JSON object"),
-            "X-Isomarch-Queue-Seconds": _header("time spent waiting for a device", "number"),
-            "X-Isomarch-Encode-Seconds": _header("time spent writing the EXR file", "number"),
-            "X-Isomarch-Device": _header("the OpenCL device that rendered the frame"),
-            "X-Isomarch-Method": _header("'grid' or 'march'"),
-            "X-Isomarch-Prep-Seconds": _header("host and device preparation time", "number"),
-            "X-Isomarch-Render-Seconds": _header("time in the render kernels", "number"),
-            "X-Isomarch-Total-Seconds": _header("the renderer's whole time", "number"),
-            "X-Isomarch-Corners-Evaluated": _header(
+            "ETag": header_doc("content hash of the EXR file"),
+            "X-Isomarch-Stats": header_doc("every render statistic, as one JSON object"),
+            "X-Isomarch-Queue-Seconds": header_doc("time spent waiting for a device", "number"),
+            "X-Isomarch-Encode-Seconds": header_doc("time spent writing the EXR file", "number"),
+            "X-Isomarch-Device": header_doc("the OpenCL device that rendered the frame"),
+            "X-Isomarch-Method": header_doc("'grid' or 'march'"),
+            "X-Isomarch-Prep-Seconds": header_doc("host and device preparation time", "number"),
+            "X-Isomarch-Render-Seconds": header_doc("time in the render kernels", "number"),
+            "X-Isomarch-Total-Seconds": header_doc("the renderer's whole time", "number"),
+            "X-Isomarch-Corners-Evaluated": header_doc(
                 "field evaluations at grid corners (0 for march)", "integer"
             ),
-            "X-Isomarch-Corners-Dense": _header(
+            "X-Isomarch-Corners-Dense": header_doc(
                 "corners a dense grid would have evaluated", "integer"
             ),
-            "X-Isomarch-Bricks-Kept": _header("grid bricks the surface may cross", "integer"),
-            "X-Isomarch-Kernel-Spec": _header("the -D defines of the kernel variant used"),
+            "X-Isomarch-Bricks-Kept": header_doc("grid bricks the surface may cross", "integer"),
+            "X-Isomarch-Kernel-Spec": header_doc("the -D defines of the kernel variant used"),
         },
     },
     **COMMON_ERRORS,
-    503: _error(
+    503: error_doc(
         "Every device is busy and the queue is full (or the wait passed queue_timeout_s). "
         "Retry after the number of seconds in Retry-After. A full queue is answered as soon "
         "as the body is read, so this may come before a 422 for the same body.",
-        {"Retry-After": _header("seconds to wait before retrying", "integer")},
+        {"Retry-After": header_doc("seconds to wait before retrying", "integer")},
     ),
-    504: _error(
+    504: error_doc(
         "The render ran past its time budget (setting render_timeout_s; limit gives it) and was "
         "stopped between kernel launches. The service goes on serving; lower the image size or "
         "the quality, or use /v1/render/check to see the cost."

@@ -219,3 +219,16 @@ class JobList(_Body):
     jobs: list[JobSummary]
     limit: int
     offset: int
+
+
+def error_doc(description: str, headers: dict[str, Any] | None = None) -> dict[str, Any]:
+    """An OpenAPI response entry with the Error body (and optional documented headers)."""
+    out: dict[str, Any] = {"model": Error, "description": description}
+    if headers:
+        out["headers"] = headers
+    return out
+
+
+def header_doc(description: str, type_: str = "string") -> dict[str, Any]:
+    """An OpenAPI response header entry."""
+    return {"description": description, "schema": {"type": type_}}
