@@ -156,6 +156,12 @@ class Settings(BaseSettings):
     redis_url: str | None = Field(
         default=None, description="Redis of the farm (farm mode), e.g. redis://host:6379/0"
     )
+    farm_queue: str = Field(
+        default="isomarch",
+        pattern=r"^[A-Za-z0-9-]{1,64}$",
+        description="farm mode: the RQ queue name (one farm per name); workers take it with "
+        "'isomarch-server worker --queue'",
+    )
     storage_root: Path | None = Field(
         default=None,
         description="where frames are written (shared by every worker in farm mode); "

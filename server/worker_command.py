@@ -50,7 +50,13 @@ def worker_command(
             "mounts it (default: settings storage_root)"
         ),
     ] = None,
-    queue: Annotated[str, typer.Option(help="farm queue name (one farm per name)")] = "isomarch",
+    queue: Annotated[
+        str | None,
+        typer.Option(
+            help="farm queue name, the service's farm_queue (default: settings farm_queue, "
+            "ISOMARCH_FARM_QUEUE, itself 'isomarch')"
+        ),
+    ] = None,
     lease_s: Annotated[
         float | None,
         typer.Option(
@@ -117,7 +123,7 @@ def worker_command(
 
     ctx = farm.WorkerContext(renderer=renderer, storage_root=root, connection=conn, lease_s=lease_s)
     farm.set_worker_context(ctx)
-    keys = farm.FarmKeys(queue)
+    keys = farm.FarmKeys(queue or settings.farm_queue)
     worker = farm.worker_class()(keys.queues, connection=conn, name=ctx.name)
     typer.echo(
         f"worker {ctx.name}: {renderer.device_name}; queues {', '.join(keys.queues)} on "

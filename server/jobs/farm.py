@@ -177,10 +177,11 @@ class RQBackend:
 
     @classmethod
     def from_settings(cls, settings: Any) -> RQBackend:
-        """The backend of ``settings`` (jobs_mode 'farm'): its redis_url and frame_lease_s."""
+        """The backend of ``settings`` (jobs_mode 'farm'): its redis_url, farm_queue and
+        frame_lease_s."""
         if not settings.redis_url:
             raise ValueError("farm mode needs redis_url (ISOMARCH_REDIS_URL)")
-        queue = getattr(settings, "farm_queue", None) or DEFAULT_QUEUE
+        queue = settings.farm_queue or DEFAULT_QUEUE
         return cls(settings.redis_url, lease_s=settings.frame_lease_s, queue=queue)
 
     # ------------------------------------------------------------------ Backend protocol

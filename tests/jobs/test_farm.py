@@ -269,6 +269,8 @@ def test_the_wiring_builds_the_backend_from_the_settings(redis_url: str, tmp_pat
     assert (backend.redis_url, backend.lease_s, backend.keys.queue) == (redis_url, 3.0, "isomarch")
     backend.start(lambda r: None)
     backend.stop()
+    other = make_backend(settings.model_copy(update={"farm_queue": "shot-042"}), [], RuntimeError)
+    assert other.keys.queue == "shot-042"
 
 
 def test_revoke_drops_a_queued_frame_and_flags_a_taken_one(redis_url: str, conn: Any) -> None:
