@@ -447,3 +447,43 @@ def test_a_killed_worker_s_frame_is_rendered_by_the_other(
     assert failed.data["frame"] == frame and failed.data["lost"] and failed.data["retry"]
     assert victim in failed.data["error"]
     assert failed.at - t_kill < LEASE_S + 1.5  # found by its lease, not by RQ's own timeouts
+
+
+def test_retry_and_idempotent_resubmission_on_the_farm(
+    redis_url: str, conn: Any, workers: Workers, root: Path, tmp_path: Path, pocl: Renderer
+) -> None:
+    """A frame that fails for real on a worker (its file name is taken by a directory) is
+    failed once its tries are spent; a resubmission with the same key is the same job; after
+    the cause is gone, a retry renders the frame on the farm."""
+    blocker = root / frame_output("farmretry", 1)
+    blocker.mkdir(parents=True)
+    m = JobManager(
+        tmp_path / "jobs.sqlite3", root, RQBackend(redis_url, lease_s=LEASE_S),
+        max_failures=2, new_id=lambda: "farmretry",
+    )
+    m.start()
+    try:
+        workers.start(1)
+        doc = _animation(3, tiny_scene())
+        view, created = m.submit(doc, "shot-7-v1")
+        again, created_again = m.submit(doc, "shot-7-v1")
+        assert created and not created_again and again.id == view.id
+        events = run_to_end(m, view.id, timeout=45)
+        job = m.get(view.id)
+        assert job.state is JobState.failed, job
+        f1 = job.frames[1]
+        assert (f1.state, f1.attempts, f1.failures) == (FrameState.failed, 2, 2)
+        assert f1.error and "IsADirectoryError" in f1.error
+        assert [f.state for f in (job.frames[0], job.frames[2])] == [FrameState.done] * 2
+        assert [e.data["retry"] for e in events if e.type == "frame.failed"] == [True, False]
+
+        blocker.rmdir()
+        m.retry(view.id)
+        run_to_end(m, view.id, timeout=45)
+        job = m.get(view.id)
+        assert job.state is JobState.done, job
+        assert (job.frames[1].attempts, job.frames[1].failures) == (3, 0)
+        want = pocl.render(Scene.model_validate(doc.frame_documents()[1])).to_exr()
+        assert _same_image(m.frame_path(view.id, 1).read_bytes(), want)
+    finally:
+        m.stop()
