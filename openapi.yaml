@@ -1028,7 +1028,7 @@ paths:
     get:
       tags:
       - service
-      summary: Liveness, queue state and limits
+      summary: Liveness, render queue, job queue and limits
       operationId: fetchHealth
       responses:
         '200':
@@ -1447,6 +1447,8 @@ components:
           title: Version
         queue:
           $ref: '#/components/schemas/QueueState'
+        jobs:
+          $ref: '#/components/schemas/JobsHealth'
         limits:
           $ref: '#/components/schemas/Limits'
         render_timeout_s:
@@ -1458,6 +1460,7 @@ components:
       - status
       - version
       - queue
+      - jobs
       - limits
       - render_timeout_s
       title: Health
@@ -1794,6 +1797,32 @@ components:
       - elapsed_s
       title: JobTimings
       description: When the job was submitted, started and finished (Unix seconds).
+    JobsHealth:
+      properties:
+        mode:
+          type: string
+          enum:
+          - embedded
+          - farm
+          title: Mode
+        workers:
+          type: integer
+          title: Workers
+          description: 'frames rendered at once: one per device (embedded), the RQ workers
+            registered on the farm''s queue, counted every few seconds (farm; at least
+            1)'
+        frames:
+          $ref: '#/components/schemas/FrameCounts'
+          description: frames of every stored job, by state
+      additionalProperties: false
+      type: object
+      required:
+      - mode
+      - workers
+      - frames
+      title: JobsHealth
+      description: 'The job queue: its mode, how many frames it renders at once, its frames
+        by state.'
     Limits:
       properties:
         max_pixels:

@@ -88,12 +88,34 @@ class QueueState(_Body):
     capacity: int = Field(description="running plus waiting renders accepted; beyond it: 503")
 
 
+class FrameCounts(_Body):
+    """How many of a job's frames are in each state."""
+
+    queued: int = 0
+    running: int = 0
+    done: int = 0
+    failed: int = 0
+    canceled: int = 0
+
+
+class JobsHealth(_Body):
+    """The job queue: its mode, how many frames it renders at once, its frames by state."""
+
+    mode: Literal["embedded", "farm"]
+    workers: int = Field(
+        description="frames rendered at once: one per device (embedded), the RQ workers "
+        "registered on the farm's queue, counted every few seconds (farm; at least 1)"
+    )
+    frames: FrameCounts = Field(description="frames of every stored job, by state")
+
+
 class Health(_Body):
     """Liveness and readiness of the service."""
 
     status: Literal["ok"]
     version: str
     queue: QueueState
+    jobs: JobsHealth
     limits: Limits
     render_timeout_s: float
 
@@ -135,16 +157,6 @@ class RenderCheck(_Body):
 
 
 # -- jobs (animations): the job resource and its frames
-class FrameCounts(_Body):
-    """How many of a job's frames are in each state."""
-
-    queued: int = 0
-    running: int = 0
-    done: int = 0
-    failed: int = 0
-    canceled: int = 0
-
-
 class JobTimings(_Body):
     """When the job was submitted, started and finished (Unix seconds)."""
 

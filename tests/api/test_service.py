@@ -16,6 +16,8 @@ def test_health(client: TestClient) -> None:
     assert body["status"] == "ok"
     assert body["queue"] == {"devices": 1, "running": 0, "waiting": 0, "capacity": 9}
     assert body["limits"] == TEST_LIMITS
+    assert body["jobs"]["mode"] == "embedded" and body["jobs"]["workers"] == 1
+    assert set(body["jobs"]["frames"]) == {"queued", "running", "done", "failed", "canceled"}
 
 
 def test_devices_lists_pocl_as_selected(client: TestClient) -> None:
@@ -56,10 +58,12 @@ def test_metrics_show_job_frames_from_the_store(make_app) -> None:
             assert time.monotonic() < deadline
             time.sleep(0.05)
         text = c.get("/metrics").text
+        health = c.get("/v1/health").json()
     assert 'isomarch_job_frames{state="done"} 0.0' in before
     assert 'isomarch_job_frames{state="done"} 2.0' in text
     assert 'isomarch_job_frames{state="queued"} 0.0' in text
     assert "isomarch_job_workers 1.0" in text
+    assert health["jobs"]["frames"]["done"] == 2 and health["jobs"]["frames"]["queued"] == 0
 
 
 def test_unmatched_paths_share_one_label(make_app) -> None:
