@@ -630,12 +630,20 @@ class Renderer:
                 np.float32(rs.z_background),
             ]
         rows = max(1, BAND_PIXELS // w)
+        # Launches return at once, so a cancel polled between enqueues would only be seen once
+        # every band had been queued. One band is kept in flight: band k+1 is enqueued, then
+        # band k is waited for, so the device stays fed and a cancel stops within two bands.
+        in_flight: cl.Event | None = None
         for row0 in range(0, h, rows):
             if cancel is not None and cancel():
+                self.queue.finish()  # the band in flight still uses the buffers
                 raise RenderCancelled("cancelled during rendering")
             nrows = min(rows, h - row0)
             cam_args[2] = np.int32(row0)
-            kern(self.queue, (w, nrows), None, *fargs, *cam_args, *method_args, *outs.values())
+            ev = kern(self.queue, (w, nrows), None, *fargs, *cam_args, *method_args, *outs.values())
+            if in_flight is not None:
+                in_flight.wait()
+            in_flight = ev
         host = {}
         for name, buf in outs.items():
             comps = 4 if name in ("rgba", "n", "p") else 1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from isomarch.server.render.engine import RenderCancelled
@@ -242,6 +244,34 @@ def test_singular_field_has_no_nan_or_inf(pocl):
 def test_cancel_stops_the_render(pocl):
     with pytest.raises(RenderCancelled):
         pocl.render(make(small(MINIMAL)), cancel=lambda: True)
+
+
+def test_a_cancel_mid_render_stops_it_within_a_launch(pocl):
+    """Kernel launches return at once: a loop that polled between enqueues would have queued
+    every band before its first poll and never seen a cancel that comes mid-render."""
+    doc = {**MINIMAL, "camera": {**MINIMAL["camera"], "width": 1280, "height": 960}}
+    scene = make(doc, method="march", march={"steps": 200})
+    band = make({**doc, "camera": {**doc["camera"], "height": 51}}, method="march",
+                march={"steps": 200})
+    pocl.render(band)  # PoCL compiles at the first launch of a shape: not during the timing
+    t0 = time.perf_counter()
+    polls = []
+
+    def cancel() -> bool:
+        polls.append(time.perf_counter() - t0)
+        return polls[-1] > 0.3
+
+    with pytest.raises(RenderCancelled):
+        pocl.render(scene, cancel=cancel)
+    stopped = time.perf_counter() - t0
+    t = time.perf_counter()
+    pocl.render(band)  # nothing of the cancelled render is left queued ahead of it
+    after = time.perf_counter() - t
+    full = time.perf_counter()
+    pocl.render(scene)
+    full = time.perf_counter() - full
+    assert stopped < 0.6 * full, (stopped, full, polls)
+    assert after < 0.25 * full, (after, full)
 
 
 @pytest.mark.parametrize("front", ["octree", "vertex"])
