@@ -42,7 +42,9 @@ class Metrics:
             "isomarch_errors", "Error responses by error code", ["code"], registry=r
         )
         self.renders = Counter(
-            "isomarch_renders", "Renders by outcome (ok, timeout, failed)", ["outcome"],
+            "isomarch_renders",
+            "Renders by outcome (ok, timeout, failed, abandoned: the client left)",
+            ["outcome"],
             registry=r,
         )
         self.render_seconds = Histogram(

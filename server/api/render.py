@@ -8,11 +8,14 @@ steps), then the grid-cell limit from the renderer's estimate, and only then the
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hashlib
 import json
 import logging
 import time
-from typing import Any
+from collections.abc import Awaitable
+from typing import Any, TypeVar
 
 import anyio
 from fastapi import APIRouter, Request, Response
@@ -28,6 +31,7 @@ from .security import Authorized
 from .uploads import BodyLimits, SceneUpload, read_scene_upload
 
 log = logging.getLogger("isomarch.server.api")
+T = TypeVar("T")
 
 router = APIRouter(prefix="/v1", tags=["render"], dependencies=[Authorized])
 
@@ -325,9 +329,17 @@ async def render_frame(request: Request, svc: ServiceDep) -> Response:
         return dict(frame.stats), exr, time.perf_counter() - t
 
     try:
-        (stats, exr, encode_s), job = await svc.pool.render(
-            work, budget_s=settings.render_timeout_s, grace_s=settings.render_grace_s
+        (stats, exr, encode_s), job = await _unless_disconnected(
+            request,
+            svc.pool.render(
+                work, budget_s=settings.render_timeout_s, grace_s=settings.render_grace_s
+            ),
         )
+    except ClientGone:
+        m.renders.labels("abandoned").inc()
+        log.info("client of request %s went away: render stopped",
+                 getattr(request.state, "request_id", "?"))
+        return Response(status_code=499)  # nobody reads it; for the access log
     except QueueFull as exc:
         raise _queue_full_error(svc, exc) from None
     except RenderTimedOut as exc:
@@ -363,6 +375,34 @@ async def render_frame(request: Request, svc: ServiceDep) -> Response:
     headers["X-Isomarch-Encode-Seconds"] = f"{encode_s:.6g}"
     headers["ETag"] = '"' + hashlib.sha256(exr).hexdigest()[:32] + '"'
     return Response(content=exr, media_type=EXR_MEDIA_TYPE, headers=headers)
+
+
+class ClientGone(Exception):
+    """The client closed the connection before its frame was ready."""
+
+
+#: how often a render in flight checks that its client is still there
+DISCONNECT_POLL_S = 0.25
+
+
+async def _unless_disconnected(request: Request, work: Awaitable[T]) -> T:
+    """``work``'s result; if the client disconnects first, ``work`` is cancelled (the render
+    pool then stops the render at its next kernel launch, freeing the device) and
+    :class:`ClientGone` is raised."""
+    task = asyncio.ensure_future(work)
+    try:
+        while True:
+            done, _ = await asyncio.wait({task}, timeout=DISCONNECT_POLL_S)
+            if done:
+                return task.result()
+            if await request.is_disconnected():
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+                raise ClientGone
+    finally:
+        if not task.done():
+            task.cancel()
 
 
 @router.post(
