@@ -36,7 +36,7 @@ from .program import BRICK, MASK_WORDS, BuiltProgram, KernelSpec, ProgramCache
 from .scene import Camera, Channel, Falloff, Scene
 
 FLT_MAX = float(np.finfo(np.float32).max)
-#: cells along the longest axis of the coarse lattice that tightens infinite-support bounds
+#: cells along the longest axis of the coarse lattice that tightens the surface bound
 TIGHTEN_RESOLUTION = 24
 #: at most this many tightening passes (each one classify launch of 24^3 boxes)
 TIGHTEN_PASSES = 2
