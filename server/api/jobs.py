@@ -378,8 +378,9 @@ def _frame_invalid(exc: FrameInvalid) -> ApiError:
     return err
 
 
-def _check_frames(doc: JobDocument, svc: Service) -> None:
-    """Every frame through the gates of POST /v1/render (runs on a worker thread)."""
+def _check_frames(doc: JobDocument, svc: Service) -> list[Scene]:
+    """Every frame through the gates of POST /v1/render (runs on a worker thread); the
+    frames' validated scenes."""
     try:
         scenes = frame_scenes(doc)
     except FrameInvalid as exc:
@@ -400,6 +401,7 @@ def _check_frames(doc: JobDocument, svc: Service) -> None:
         except UnrenderableScene as exc:  # what the render route's handler answers, per frame
             err = ApiError(422, "limit_exceeded", str(exc), field=exc.field, limit=exc.limit)
             raise _in_frame(k, err) from None
+    return scenes
 
 
 def _cost_key(scene: Scene) -> str:
@@ -454,9 +456,11 @@ async def submit_job(
     except ValidationError as exc:
         raise validation_api_error(exc) from None
     _frame_limit(doc, svc)
-    await anyio.to_thread.run_sync(_check_frames, doc, svc)
+    scenes = await anyio.to_thread.run_sync(_check_frames, doc, svc)
     try:
-        view, created = await _call(svc.jobs.submit, doc, idempotency_key)
+        view, created = await anyio.to_thread.run_sync(
+            lambda: svc.jobs.submit(doc, idempotency_key, scenes=scenes)
+        )
     except JobConflict as exc:
         raise ApiError(
             409,
@@ -467,8 +471,6 @@ async def submit_job(
             "new key for a new job",
             field="Idempotency-Key",
         ) from None
-    except FrameInvalid as exc:  # the manager's own check; the one above should have caught it
-        raise _frame_invalid(exc) from None
     response.status_code = 201 if created else 200
     response.headers["Location"] = _location(view.id)
     return job_resource(view)

@@ -36,7 +36,7 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -217,17 +217,25 @@ class JobManager:
             self._store.close()
 
     # ------------------------------------------------------------------ jobs
-    def submit(self, doc: JobDocument, idempotency_key: str | None = None) -> tuple[JobView, bool]:
+    def submit(
+        self,
+        doc: JobDocument,
+        idempotency_key: str | None = None,
+        *,
+        scenes: Sequence[Scene] | None = None,
+    ) -> tuple[JobView, bool]:
         """The job, and whether it was created now (False: the key was seen with the same
-        document). Validates every frame first (model.FrameInvalid); JobConflict when the key
-        was used with another document."""
+        document). Validates every frame first (model.FrameInvalid), unless ``scenes`` gives
+        the caller's own validation of them (``model.frame_scenes(doc)``: the HTTP layer has
+        them from its gates); JobConflict when the key was used with another document."""
         document = doc.model_dump(mode="json", by_alias=True)
         digest = document_hash(document)
         if idempotency_key is not None:
             seen = self._seen(idempotency_key, digest)
             if seen is not None:
                 return seen, False
-        scenes = frame_scenes(doc)
+        if scenes is None:
+            scenes = frame_scenes(doc)
         frames = [
             (json.dumps(patch, separators=(",", ":")), _spec_key(scene))
             for patch, scene in zip(doc.patches(), scenes, strict=True)
