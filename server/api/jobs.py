@@ -59,7 +59,7 @@ from .schemas import (
     header_doc,
 )
 from .security import Authorized
-from .uploads import _declared_length, _too_large
+from .uploads import declared_length, read_limited_body, too_large
 
 router = APIRouter(prefix="/v1", tags=["jobs"], dependencies=[Authorized])
 
@@ -344,9 +344,9 @@ def _location(job_id: str) -> str:
 # -- submission: every frame checked before anything is queued
 async def _read_document(request: Request, svc: Service) -> bytes:
     limit = svc.settings.max_body_bytes
-    declared = _declared_length(request)
+    declared = declared_length(request)
     if declared is not None and declared > limit:
-        raise _too_large("the job document", "body", limit, "max_body_bytes")
+        raise too_large("the job document", "body", limit, "max_body_bytes")
     media_type, _ = parse_options_header(request.headers.get("content-type"))
     if not (media_type == b"application/json" or media_type.endswith(b"+json")):
         shown = media_type.decode("latin-1")[:60] or "none"
@@ -356,12 +356,7 @@ async def _read_document(request: Request, svc: Service) -> bytes:
             f"Content-Type {shown!r} is not accepted: send the job document as application/json",
             field="Content-Type",
         )
-    buf = bytearray()
-    async for chunk in request.stream():
-        buf += chunk
-        if len(buf) > limit:
-            raise _too_large("the job document", "body", limit, "max_body_bytes")
-    return bytes(buf)
+    return await read_limited_body(request, limit, "the job document", "max_body_bytes")
 
 
 def _in_frame(k: int, err: ApiError) -> ApiError:

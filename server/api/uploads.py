@@ -39,7 +39,7 @@ class SceneUpload:
     mesh_file: bytes | None = None
 
 
-def _too_large(what: str, field: str | None, limit: int, setting: str) -> ApiError:
+def too_large(what: str, field: str | None, limit: int, setting: str) -> ApiError:
     return ApiError(
         413,
         "payload_too_large",
@@ -50,7 +50,7 @@ def _too_large(what: str, field: str | None, limit: int, setting: str) -> ApiErr
     )
 
 
-def _declared_length(request: Request) -> int | None:
+def declared_length(request: Request) -> int | None:
     raw = request.headers.get("content-length")
     if raw is None:
         return None
@@ -66,15 +66,15 @@ def _declared_length(request: Request) -> int | None:
 async def read_scene_upload(request: Request, limits: BodyLimits) -> SceneUpload:
     """The scene (and mesh file) of a render request; 413/415/422 as :class:`ApiError`."""
     media_type, params = parse_options_header(request.headers.get("content-type"))
-    declared = _declared_length(request)
+    declared = declared_length(request)
     if declared is not None and declared > limits.max_body_bytes:
-        raise _too_large("the request body", "body", limits.max_body_bytes, "max_body_bytes")
+        raise too_large("the request body", "body", limits.max_body_bytes, "max_body_bytes")
     if media_type == b"application/json" or media_type.endswith(b"+json"):
         # a JSON body is the scene document alone: the scene limit is the binding one
         if declared is not None and declared > limits.max_scene_bytes:
-            raise _too_large("the scene document", "body", limits.max_scene_bytes,
+            raise too_large("the scene document", "body", limits.max_scene_bytes,
                              "max_scene_bytes")
-        return SceneUpload(scene_json=await _read_body(request, limits.max_scene_bytes))
+        return SceneUpload(scene_json=await read_limited_body(request, limits.max_scene_bytes))
     if media_type == b"multipart/form-data":
         boundary = params.get(b"boundary")
         if not boundary:
@@ -90,12 +90,19 @@ async def read_scene_upload(request: Request, limits: BodyLimits) -> SceneUpload
     )
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
+async def read_limited_body(
+    request: Request,
+    limit: int,
+    what: str = "the scene document",
+    setting: str = "max_scene_bytes",
+) -> bytes:
+    """The body, read while it streams in; 413 naming ``what`` and ``setting`` as soon as it
+    passes ``limit`` bytes (never buffered whole first)."""
     buf = bytearray()
     async for chunk in request.stream():
         buf += chunk
         if len(buf) > limit:
-            raise _too_large("the scene document", "body", limit, "max_scene_bytes")
+            raise too_large(what, "body", limit, setting)
     return bytes(buf)
 
 
@@ -165,12 +172,12 @@ class _PartCollector:
         buf += data[start:end]
         if self._name == "scene" and len(buf) > self.limits.max_scene_bytes:
             self._fail(
-                _too_large("the scene part", "scene", self.limits.max_scene_bytes,
+                too_large("the scene part", "scene", self.limits.max_scene_bytes,
                            "max_scene_bytes")
             )
         if self._name == "mesh" and len(buf) > self.limits.max_mesh_file_bytes:
             self._fail(
-                _too_large("the mesh file", "mesh", self.limits.max_mesh_file_bytes,
+                too_large("the mesh file", "mesh", self.limits.max_mesh_file_bytes,
                            "max_mesh_file_bytes")
             )
 
@@ -186,7 +193,7 @@ async def _read_multipart(request: Request, boundary: bytes, limits: BodyLimits)
         async for chunk in request.stream():
             total += len(chunk)
             if total > limits.max_body_bytes:
-                raise _too_large("the request body", "body", limits.max_body_bytes,
+                raise too_large("the request body", "body", limits.max_body_bytes,
                                  "max_body_bytes")
             parser.write(chunk)
         parser.finalize()
