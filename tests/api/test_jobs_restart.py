@@ -13,7 +13,6 @@ import email.policy
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -27,6 +26,7 @@ import pytest
 from isomarch.server.render.exr import decode_exr
 
 from ..render.helpers import MINIMAL
+from .helpers import free_port
 
 SERVER = Path(sys.executable).with_name("isomarch-server")
 
@@ -34,16 +34,10 @@ FRAMES = 12
 SCENE = {**copy.deepcopy(MINIMAL), "camera": {**MINIMAL["camera"], "width": 320, "height": 240}}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def serving(data_dir: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
     """The server on a free port with ``data_dir``; killed (if still alive) on the way out."""
-    port = _free_port()
+    port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ISOMARCH_")}
     env.update(ISOMARCH_DATA_DIR=str(data_dir), ISOMARCH_LOG_LEVEL="warning")
     log = open(data_dir / f"server-{port}.log", "wb")  # noqa: SIM115 - closed below

@@ -7,7 +7,6 @@ that the engine itself stops within a launch of a cancel).
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -15,10 +14,9 @@ from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 from isomarch.server.app import create_app
 
-from .helpers import SCENE, api_settings
+from .helpers import SCENE, api_settings, served_in_thread
 
 
 class SlowRenderer:
@@ -50,29 +48,11 @@ class SlowRenderer:
         return RenderCancelled
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def served(pocl) -> Iterator[tuple[str, SlowRenderer]]:
     slow = SlowRenderer(pocl, seconds=30.0)
-    port = _free_port()
-    srv = uvicorn.Server(uvicorn.Config(
-        create_app(api_settings(render_timeout_s=120), renderers=[slow]),
-        host="127.0.0.1", port=port, log_level="warning",
-    ))
-    t = threading.Thread(target=srv.run, daemon=True)
-    t.start()
-    deadline = time.monotonic() + 60
-    while not srv.started:
-        assert t.is_alive() and time.monotonic() < deadline, "server did not start"
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{port}", slow
-    srv.should_exit = True
-    t.join(10)
+    with served_in_thread(create_app(api_settings(render_timeout_s=120), renderers=[slow])) as b:
+        yield b, slow
 
 
 def test_a_client_that_leaves_stops_its_render(served: tuple[str, SlowRenderer]) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,15 +15,9 @@ import httpx
 import pytest
 from isomarch.server.render.exr import decode_exr
 
-from .helpers import SCENE, scene
+from .helpers import SCENE, free_port, scene
 
 SERVER = Path(sys.executable).with_name("isomarch-server")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _env(**extra: str) -> dict[str, str]:
@@ -35,7 +28,7 @@ def _env(**extra: str) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    port = _free_port()
+    port = free_port()
     settings = tmp_path_factory.mktemp("settings") / "isomarch.toml"
     settings.write_text("max_pixels = 4096\nqueue_size = 2\n")
     proc = subprocess.Popen(
@@ -109,7 +102,7 @@ def test_served_over_a_socket(server: str) -> None:
 
 def test_bad_settings_stop_the_start_with_a_message() -> None:
     proc = subprocess.run(
-        [str(SERVER), "serve", "--port", str(_free_port())],
+        [str(SERVER), "serve", "--port", str(free_port())],
         env=_env(ISOMARCH_MAX_PIXELS="-5"), capture_output=True, text=True, timeout=60,
     )
     assert proc.returncode == 2
@@ -118,7 +111,7 @@ def test_bad_settings_stop_the_start_with_a_message() -> None:
 
 def test_a_missing_device_stops_the_start() -> None:
     proc = subprocess.run(
-        [str(SERVER), "serve", "--port", str(_free_port())],
+        [str(SERVER), "serve", "--port", str(free_port())],
         env=_env(ISOMARCH_DEVICES="no-such-device-anywhere"), capture_output=True, text=True,
         timeout=60,
     )

@@ -3,48 +3,28 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
-import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 from isomarch.client.cli import app
 from isomarch.server.app import create_app
 from isomarch.server.render.exr import decode_exr
 from typer.testing import CliRunner
 
-from ..api.helpers import SCENE, api_settings, scene, scratch_data_dir
+from ..api.helpers import SCENE, api_settings, free_port, scene, scratch_data_dir, served_in_thread
 
 CLIENT = Path(sys.executable).with_name("isomarch")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(pocl) -> Iterator[str]:
-    port = _free_port()
     api = create_app(api_settings(data_dir=scratch_data_dir()), renderers=[pocl])
-    srv = uvicorn.Server(uvicorn.Config(api, host="127.0.0.1", port=port, log_level="warning"))
-    t = threading.Thread(target=srv.run, daemon=True)
-    t.start()
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while not srv.started:
-        assert t.is_alive() and time.monotonic() < deadline, "server did not start"
-        time.sleep(0.05)
-    yield base
-    srv.should_exit = True
-    t.join(10)
+    with served_in_thread(api) as base:
+        yield base
 
 
 def run(server: str, *args: str):
@@ -86,7 +66,7 @@ def test_a_refused_scene_prints_field_and_limit_and_exits_1(server, tmp_path):
 def test_local_problems_exit_2_and_unreachable_exits_3(server, tmp_path):
     res = run(server, "render", str(tmp_path / "missing.json"), "-o", str(tmp_path / "x.exr"))
     assert res.exit_code == 2 and "cannot read scene" in res.output
-    res = run(f"http://127.0.0.1:{_free_port()}", "render", str(write(tmp_path, SCENE)),
+    res = run(f"http://127.0.0.1:{free_port()}", "render", str(write(tmp_path, SCENE)),
               "-o", str(tmp_path / "x.exr"))
     assert res.exit_code == 3 and "cannot reach the service" in res.output
 
