@@ -145,6 +145,11 @@ _STARLETTE_CODES: dict[int, ErrorCode] = {
 }
 
 
+def unrenderable_error(exc: UnrenderableScene) -> ApiError:
+    """The 422 of a valid scene the renderer refuses (it names the field and the limit)."""
+    return ApiError(422, "limit_exceeded", str(exc), field=exc.field, limit=exc.limit)
+
+
 def install_handlers(app: FastAPI) -> None:
     """Route every error path of the app to an Error body."""
 
@@ -154,10 +159,7 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(UnrenderableScene)
     async def _unrenderable(request: Request, exc: UnrenderableScene) -> JSONResponse:
-        return error_response(
-            request,
-            ApiError(422, "limit_exceeded", str(exc), field=exc.field, limit=exc.limit),
-        )
+        return error_response(request, unrenderable_error(exc))
 
     @app.exception_handler(RequestValidationError)
     async def _request_validation(request: Request, exc: RequestValidationError) -> JSONResponse:

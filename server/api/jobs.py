@@ -45,7 +45,7 @@ from ..jobs.states import FrameState, JobState
 from ..render.prep import UnrenderableScene
 from ..render.scene import Scene
 from .deps import Service, ServiceDep
-from .errors import ApiError, validation_api_error
+from .errors import ApiError, unrenderable_error, validation_api_error
 from .render import EXR_MEDIA_TYPE, check_cheap_limits, check_cost_limits
 from .schemas import (
     FrameCounts,
@@ -394,8 +394,7 @@ def _check_frames(doc: JobDocument, svc: Service) -> list[Scene]:
         except ApiError as err:
             raise _in_frame(k, err) from None
         except UnrenderableScene as exc:  # what the render route's handler answers, per frame
-            err = ApiError(422, "limit_exceeded", str(exc), field=exc.field, limit=exc.limit)
-            raise _in_frame(k, err) from None
+            raise _in_frame(k, unrenderable_error(exc)) from None
     return scenes
 
 
