@@ -58,21 +58,6 @@ class FieldPrep:
     seeds: np.ndarray  # (M,3) local positions of the vertices that can hold inside (front seeds)
 
 
-def k_of_q(falloff: Falloff, q: np.ndarray, sharpness: float) -> np.ndarray:
-    """k(q) of FIELD.md in float64, 0 outside the support."""
-    q = np.asarray(q, dtype=np.float64)
-    if falloff is Falloff.linear:
-        return np.where(q < 1, 1 - np.sqrt(np.minimum(q, 1)), 0.0)
-    if falloff is Falloff.soft:
-        return np.where(q < 1, (1 - np.minimum(q, 1)) ** 3, 0.0)
-    if falloff is Falloff.wyvill:
-        w = 1 - (4 / 9) * q**3 + (17 / 9) * q**2 - (22 / 9) * q
-        return np.where(q < 1, w, 0.0)
-    if falloff is Falloff.blinn:
-        return np.exp(-sharpness * q)
-    return 1.0 / np.maximum(q, 1e-12)
-
-
 def prepare_field(scene: Scene) -> FieldPrep:
     """Everything about the field that does not depend on the grid resolution."""
     fld = scene.field
