@@ -18,11 +18,23 @@ def _device_names() -> list[str]:
     return names
 
 
-@pytest.fixture(scope="session", params=_device_names())
+def _device_params(names: list[str]) -> list:
+    """One fixture param per device name; every non-PoCL one carries the ``gpu`` mark.
+
+    The mark is put on the param, so it is on the test items at collection time and
+    ``-m gpu`` / ``-m "not gpu"`` select on it (a mark applied inside the fixture comes after
+    selection and selects nothing)."""
+    return [
+        pytest.param(name, id=name)
+        if name == "pocl"
+        else pytest.param(name, id=name, marks=pytest.mark.gpu)
+        for name in names
+    ]
+
+
+@pytest.fixture(scope="session", params=_device_params(_device_names()))
 def renderer(request: pytest.FixtureRequest) -> Renderer:
     """A Renderer on each available device (tests using it run once per device)."""
-    if request.param != "pocl":
-        request.applymarker(pytest.mark.gpu)
     return Renderer(device=request.param)
 
 
