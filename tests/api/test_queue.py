@@ -82,12 +82,22 @@ class SlowPolls:
         return self.real.render(scene, cancel=cancel)
 
 
-class Stubborn(SlowPolls):
-    """Scenes 31 pixels wide ignore cancellation and take `delay` before rendering."""
+class Stubborn:
+    """Scenes 31 pixels wide ignore cancellation and are held at a gate until ``release`` is
+    set (a kernel that overruns), then rendered; other scenes render normally."""
+
+    def __init__(self, real: Renderer) -> None:
+        self.real = real
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def estimate(self, scene: Any) -> dict:
+        return self.real.estimate(scene)
 
     def render(self, scene: Any, cancel: Any = None) -> Any:
         if scene.camera.width == 31:
-            time.sleep(self.delay)
+            self.entered.set()
+            self.release.wait(30)  # bounded only so a broken test cannot hang forever
             return self.real.render(scene)
         return self.real.render(scene, cancel=cancel)
 
@@ -167,17 +177,21 @@ async def test_after_a_timeout_the_service_goes_on(make_app, pocl: Renderer) -> 
 
 
 async def test_a_kernel_that_overruns_the_grace_is_abandoned(make_app, pocl: Renderer) -> None:
-    """The response does not wait past budget + grace; the device comes back when done."""
-    app = make_app(renderers=[Stubborn(pocl, delay=1.0)], render_timeout_s=0.1,
-                   render_grace_s=0.1)
+    """The response does not wait for a render that overruns budget + grace: it is answered
+    while that render is still held; the device comes back only when the render returns."""
+    stubborn = Stubborn(pocl)
+    app = make_app(renderers=[stubborn], render_timeout_s=0.1, render_grace_s=0.1)
     pool = app.state.service.pool
     async with serving(app) as c:
-        t0 = time.monotonic()
-        r = await c.post("/v1/render", json=scene(**{"camera.width": 31}))
-        assert r.status_code == 504
-        assert "abandoned" in r.json()["message"]
-        assert time.monotonic() - t0 < 0.9
-        assert pool.running == 1, "the device is still busy with the abandoned render"
+        try:
+            r = await c.post("/v1/render", json=scene(**{"camera.width": 31}))
+            assert stubborn.entered.is_set(), "the render never started"
+            assert not stubborn.release.is_set()
+            assert r.status_code == 504, r.text
+            assert "abandoned" in r.json()["message"], "the response waited for the render"
+            assert pool.running == 1, "the device is still busy with the abandoned render"
+        finally:
+            stubborn.release.set()
         await until(lambda: pool.running == 0)
         assert (await c.post("/v1/render", json=SCENE)).status_code == 200
 
