@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -58,5 +60,44 @@ def test_smoke_report_writes_png_md_json(tmp_path):
         for key in ("best", "best_s", "march_best", "march_best_s", "speedup", "grid_best",
                     "grid_speedup", "grid_speedup_film"):
             assert key in s, key
-        if s["best"] and s["march_best"]:
-            assert s["speedup"] >= 1.0 - 1e-12  # the fastest is never slower than march's best
+        _check_summary(case, meta["bar"])
+
+
+def _check_summary(case: dict, bar: dict) -> None:
+    """The summary recomputed from the case's runs: each run's meets_bar from its errors and
+    the bar in meta, the fastest runs meeting it (overall, march, grid) and the speedups."""
+    name, s = case["name"], case["summary"]
+    rows = list({r["label"]: r for r in case["runs"]}.values())  # the last row per setting
+    for r in rows:
+        if "crash" in r:
+            continue
+        e = r["error"]
+        p99 = e["depth"]["p99"]
+        depth_ok = p99 < bar["depth_p99"] if p99 is not None else e["reference_hits"] == 0
+        meets = depth_ok and e["coverage"] < bar["coverage"] and not e["nonfinite"]
+        assert e["meets_bar"] == meets, (name, r["label"], e)
+    ok = [r for r in rows if "crash" not in r and r["error"]["meets_bar"]]
+
+    def fastest(method: str | None) -> dict | None:
+        cands = [r for r in ok if method is None or r["method"] == method]
+        return min(cands, key=lambda r: r["time"]["total_s"]) if cands else None
+
+    by_label = {r["label"]: r for r in rows}
+    for key, method in (("best", None), ("march_best", "march"), ("grid_best", "grid")):
+        want = fastest(method)
+        if want is None:
+            assert s[key] is None, (name, key, s)
+            continue
+        assert s[key] in by_label, (name, key, s[key])
+        named = by_label[s[key]]
+        assert named["error"]["meets_bar"], (name, key, s[key])
+        assert method is None or named["method"] == method, (name, key, s[key])
+        assert s[f"{key}_s"] == named["time"]["total_s"] == want["time"]["total_s"], (name, key)
+    if s["best"] and s["march_best"]:
+        assert s["speedup"] == pytest.approx(s["march_best_s"] / s["best_s"], rel=1e-12), name
+    else:
+        assert s["speedup"] is None, (name, s)
+    if s["grid_best"] and s["march_best"]:
+        assert s["grid_speedup"] == pytest.approx(s["march_best_s"] / s["grid_best_s"], rel=1e-12)
+    else:
+        assert s["grid_speedup"] is None, (name, s)
