@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import pytest
+import redis
 from isomarch.server.jobs import states
 from isomarch.server.jobs.backend import FrameReport, FrameTask, frame_output
 from isomarch.server.jobs.states import FrameState, FrameStatus
@@ -25,6 +27,28 @@ from isomarch.server.jobs.states import FrameState, FrameStatus
 from tests.render.helpers import MINIMAL
 
 REDIS_MISSING = "redis-server not installed (Debian package redis-server); farm tests skipped"
+REDIS_MISSING_IN_CI = (
+    "redis-server not installed (Debian package redis-server), and CI is set: a green CI run "
+    "must include the farm tests, so they fail here instead of being skipped"
+)
+
+
+def in_ci() -> bool:
+    """True where the environment variable CI is set (CI=true, as CI services and .ci/run
+    set it); CI=0 / CI=false count as unset."""
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+def require_redis_server() -> str:
+    """The redis-server binary's path. Without one the calling test module is skipped, saying
+    why, except under CI, where that is a failure: CI must not pass with no farm test run."""
+    binary = shutil.which("redis-server")
+    if binary is None:
+        if in_ci():
+            pytest.fail(REDIS_MISSING_IN_CI, pytrace=False)
+        # one line in the summary of `make test` (-ra), rather than one per test
+        pytest.skip(REDIS_MISSING, allow_module_level=True)
+    return binary
 
 
 def tiny_scene(width: int = 32, height: int = 24, resolution: int = 16) -> dict[str, Any]:
@@ -59,10 +83,7 @@ def wait_for(pred: Callable[[], Any], timeout: float, what: str, every: float = 
 @contextmanager
 def redis_server(workdir: Path) -> Iterator[str]:
     """A throw-away redis-server on loopback (no persistence); its URL. Always stopped."""
-    import redis
-
-    binary = shutil.which("redis-server")
-    assert binary is not None
+    binary = require_redis_server()
     port = free_port()
     log = open(workdir / "redis.log", "wb")
     proc = subprocess.Popen(

@@ -1,8 +1,9 @@
 """Farm mode on a real redis-server: RQBackend, render_frame and ``isomarch-server worker``.
 
 The fixture starts its own redis-server on a free loopback port (no persistence) and stops it
-at the end; without the binary these tests are skipped, and ``make test`` says why. Frames are
-tiny (32x24 px, a 2-vertex scene) except where a test must catch one while it renders.
+at the end; without the binary these tests are skipped, and ``make test`` says why, except
+where the environment variable CI is set: there a missing binary fails them. Frames are tiny
+(32x24 px, a 2-vertex scene) except where a test must catch one while it renders.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +23,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import redis
 from isomarch.server.jobs import farm
 from isomarch.server.jobs.backend import FrameTask, frame_output
 from isomarch.server.jobs.farm import FarmKeys, RQBackend, WorkerContext, rq_job_id
@@ -33,11 +36,11 @@ from isomarch.server.render.scene import Scene
 
 from tests.jobs.conftest import run_to_end
 from tests.jobs.farm_helpers import (
-    REDIS_MISSING,
     MiniManager,
     Workers,
     free_port,
     redis_server,
+    require_redis_server,
     slow_scene,
     tiny_scene,
     wait_for,
@@ -46,10 +49,7 @@ from tests.jobs.farm_helpers import (
 #: short enough that a killed worker's frame comes back within the test's patience
 LEASE_S = 2.0
 
-if shutil.which("redis-server") is None:
-    # one line in the summary of `make test` (-ra), rather than one per test
-    pytest.skip(REDIS_MISSING, allow_module_level=True)
-redis = pytest.importorskip("redis")
+require_redis_server()  # skips this module without the binary; fails it under CI
 pytestmark = pytest.mark.farm
 
 
@@ -159,6 +159,23 @@ def test_worker_without_redis_names_the_url(tmp_path: Path) -> None:
     assert "Traceback" not in proc.stderr
 
 
+def test_a_missing_redis_server_fails_under_ci_and_skips_elsewhere(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(shutil, "which", lambda name, *a, **kw: None)
+    for ci in ("true", "1", "yes"):
+        monkeypatch.setenv("CI", ci)
+        with pytest.raises(pytest.fail.Exception, match="CI is set"):
+            require_redis_server()
+    for ci in ("", "false", "0", None):
+        if ci is None:
+            monkeypatch.delenv("CI", raising=False)
+        else:
+            monkeypatch.setenv("CI", ci)
+        with pytest.raises(pytest.skip.Exception, match="farm tests skipped"):
+            require_redis_server()
+
+
 def test_render_frame_outside_a_worker_says_so() -> None:
     with pytest.raises(RuntimeError, match="isomarch-server worker"):
         farm.render_frame(_task().to_json())
@@ -238,21 +255,54 @@ def test_a_render_error_is_a_failed_report(in_process: WorkerContext, conn: Any)
     assert not conn.exists(FarmKeys().lease(task.key))
 
 
+class _PubSubWatch:
+    """Counts the pubsub polls begun after one returned since the worker unsubscribed.
+
+    RQ's own exit sends the unsubscribe and only then stops its pubsub thread: the reply wakes
+    the thread, which begins another poll, and the exit waits that poll out (60 s). The farm's
+    worker stops the thread first, so the reply ends it and no poll begins after it. A late
+    poll is counted and made to return at once, so the test fails instead of waiting."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.sent = threading.Event()
+        self.replied = threading.Event()
+        self.late_polls = 0
+        poll, unsub = redis.client.PubSub.get_message, redis.client.PubSub.unsubscribe
+
+        def unsubscribe(ps: Any, *args: Any, **kw: Any) -> Any:
+            self.sent.set()
+            return unsub(ps, *args, **kw)
+
+        def get_message(ps: Any, *args: Any, **kw: Any) -> Any:
+            if self.replied.is_set():
+                self.late_polls += 1
+                kw["timeout"] = 0.0
+            out = poll(ps, *args, **kw)
+            if self.sent.is_set():
+                self.replied.set()
+            return out
+
+        monkeypatch.setattr(redis.client.PubSub, "unsubscribe", unsubscribe)
+        monkeypatch.setattr(redis.client.PubSub, "get_message", get_message)
+
+
 def test_workers_take_more_urgent_frames_first(
-    in_process: WorkerContext, redis_url: str, conn: Any
+    in_process: WorkerContext, redis_url: str, conn: Any, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     backend = RQBackend(redis_url, lease_s=LEASE_S)  # not started: reports stay in the list
     for job, priority in (("low", -5), ("mid", 0), ("high", 5), ("mid2", 0), ("high2", 1)):
         backend.submit(_task(job=job, priority=priority))
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    t0 = time.monotonic()
+    watch = _PubSubWatch(monkeypatch)
     try:  # the worker's RQ worker, in this process, until the queues are empty
         worker = farm.worker_class()(FarmKeys().queues, connection=conn)
         worker.work(burst=True, logging_level="WARNING")
     finally:
         for s, h in handlers.items():
             signal.signal(s, h)
-    assert time.monotonic() - t0 < 15  # and it exits promptly (no 60 s pubsub wait)
+    # and it exits promptly: its pubsub thread began no poll after the unsubscribe reply
+    assert watch.sent.is_set(), "the worker never unsubscribed"
+    assert watch.late_polls == 0, "the exit waited on a pubsub poll begun after unsubscribing"
     order = [r.job_id for r in _reports(conn) if r.kind == "started"]
     assert order == ["high", "high2", "mid", "mid2", "low"]
     assert all(r.stats["program_cached"] for r in _reports(conn)[3::2])  # one program
@@ -399,12 +449,14 @@ def test_cancel_drops_queued_frames_and_stops_the_running_one(
     view, _ = farm_manager.submit(_animation(4, slow_scene()))
     wait_for(lambda: list(conn.scan_iter(keys.lease("*"))), 30, "a frame to start")
     assert [f.frame for f in farm_manager.get(view.id).frames if f.state == "running"] == [0]
-    t0 = time.monotonic()
     farm_manager.cancel(view.id)
-    events = run_to_end(farm_manager, view.id, timeout=10)
-    assert time.monotonic() - t0 < 5  # frame 0 stopped mid-frame, not at its end
+    events = run_to_end(farm_manager, view.id, timeout=30)
+    # the one worker takes frames in order: once a job submitted after the cancel is done,
+    # any frame wrongly left in the queue ahead of it has been taken (and seen below)
+    after, _ = farm_manager.submit(_animation(1, tiny_scene()))
+    run_to_end(farm_manager, after.id, timeout=30)
+    assert farm_manager.get(after.id, frames=False).state is JobState.done
 
-    time.sleep(1.0)  # time for a frame wrongly left in a queue to be taken
     job = farm_manager.get(view.id)
     assert job.state is JobState.canceled
     assert all(f.state is FrameState.canceled for f in job.frames)
@@ -412,8 +464,11 @@ def test_cancel_drops_queued_frames_and_stops_the_running_one(
         0
     ]
     stopped = [e for e in events if e.type == "frame.canceled" and "attempt" in e.data]
-    assert [e.data["frame"] for e in stopped] == [0]  # the running one, stopped by its worker
-    assert not list(root.rglob("*.exr"))
+    # the running one, stopped by its worker mid-frame: a frame run to its end would have
+    # reported done and written its file
+    assert [e.data["frame"] for e in stopped] == [0]
+    assert not [e for e in farm_manager.events(view.id) if e.type == "frame.done"]
+    assert not any((root / frame_output(view.id, k)).exists() for k in range(4))
     assert not any(conn.llen(f"rq:queue:{q}") for q in keys.queues)
     assert not list(conn.scan_iter(keys.lease("*")))
     assert proc.poll() is None  # the worker goes on
@@ -431,7 +486,6 @@ def test_a_killed_worker_s_frame_is_rendered_by_the_other(
     pid = int(victim.rsplit("-", 1)[1])
     assert pid in {p.pid for p in procs}
     workers.kill(pid)
-    t_kill = time.time()
     frame = int(lease.decode().rsplit("/", 2)[1])
 
     events = run_to_end(farm_manager, view.id, timeout=60)
@@ -445,8 +499,8 @@ def test_a_killed_worker_s_frame_is_rendered_by_the_other(
     assert again.worker in _worker_names(workers) - {victim}
     (failed,) = [e for e in events if e.type == "frame.failed"]
     assert failed.data["frame"] == frame and failed.data["lost"] and failed.data["retry"]
-    assert victim in failed.data["error"]
-    assert failed.at - t_kill < LEASE_S + 1.5  # found by its lease, not by RQ's own timeouts
+    # found by its lease running out (RQBackend's check), not by RQ's own timeouts
+    assert failed.data["error"] == f"lease of worker {victim!r} ran out", failed.data
 
 
 def test_retry_and_idempotent_resubmission_on_the_farm(
