@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from isomarch.server.render.engine import RenderCancelled
@@ -246,32 +244,68 @@ def test_cancel_stops_the_render(pocl):
         pocl.render(make(small(MINIMAL)), cancel=lambda: True)
 
 
-def test_a_cancel_mid_render_stops_it_within_a_launch(pocl):
+def test_a_cancel_mid_render_stops_it_within_a_launch(pocl, monkeypatch):
     """Kernel launches return at once: a loop that polled between enqueues would have queued
-    every band before its first poll and never seen a cancel that comes mid-render."""
+    every band before its first poll and never seen a cancel that comes mid-render. The march
+    method polls the hook once per band of BAND_PIXELS // width rows, before that band's launch,
+    with one band in flight: at poll k, k - 1 bands are launched and all but the last done."""
+    import pyopencl as cl
+    from isomarch.server.render.engine import BAND_PIXELS
+    from isomarch.server.render.program import KernelSpec
+
     doc = {**MINIMAL, "camera": {**MINIMAL["camera"], "width": 1280, "height": 960}}
     scene = make(doc, method="march", march={"steps": 200})
     band = make({**doc, "camera": {**doc["camera"], "height": 51}}, method="march",
                 march={"steps": 200})
-    pocl.render(band)  # PoCL compiles at the first launch of a shape: not during the timing
-    t0 = time.perf_counter()
-    polls = []
+    before = pocl.render(band)  # builds the program the full frame uses too
+    rows = BAND_PIXELS // 1280
+    bands = -(-960 // rows)
+    assert rows == 51 and bands == 19
+
+    built = pocl.programs.get(KernelSpec.for_scene(scene))
+    launch = built.kernels["im_render_march"]
+    launches: list[cl.Event] = []
+
+    def counted(*args, **kw):
+        ev = launch(*args, **kw)
+        launches.append(ev)
+        return ev
+
+    monkeypatch.setitem(built.kernels, "im_render_march", counted)
+
+    def done(ev: cl.Event) -> bool:
+        return ev.command_execution_status == cl.command_execution_status.COMPLETE
+
+    cancel_at = 3  # the hook says cancel from its 3rd poll on: bands 1 and 2 are launched
+    polls: list[tuple[int, bool]] = []  # per poll: bands launched, all but the last one done
 
     def cancel() -> bool:
-        polls.append(time.perf_counter() - t0)
-        return polls[-1] > 0.3
+        polls.append((len(launches), all(done(ev) for ev in launches[:-1])))
+        return len(polls) >= cancel_at
 
     with pytest.raises(RenderCancelled):
         pocl.render(scene, cancel=cancel)
-    stopped = time.perf_counter() - t0
-    t = time.perf_counter()
-    pocl.render(band)  # nothing of the cancelled render is left queued ahead of it
-    after = time.perf_counter() - t
-    full = time.perf_counter()
-    pocl.render(scene)
-    full = time.perf_counter() - full
-    assert stopped < 0.6 * full, (stopped, full, polls)
-    assert after < 0.25 * full, (after, full)
+    assert polls == [(k, True) for k in range(cancel_at)], polls  # stopped at the first True
+    assert len(launches) == cancel_at - 1 < bands  # the rest of the frame was never launched
+    assert all(done(ev) for ev in launches)  # and nothing of it is left on the queue
+
+    launches.clear()
+    after = pocl.render(band)  # the next render works, and draws what it drew before
+    assert len(launches) == 1
+    assert before.channels.keys() == after.channels.keys()
+    for name, arr in before.channels.items():
+        assert np.array_equal(arr, after.channels[name], equal_nan=True), name
+
+    # uncancelled, the hook is polled once per band, each before that band's launch
+    launched_at_poll: list[int] = []
+
+    def never() -> bool:
+        launched_at_poll.append(len(launches))
+        return False
+
+    launches.clear()
+    pocl.render(scene, cancel=never)
+    assert launched_at_poll == list(range(bands)) and len(launches) == bands
 
 
 @pytest.mark.parametrize("front", ["octree", "vertex"])
