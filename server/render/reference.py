@@ -47,14 +47,16 @@ The visible hit of a ray ``o + t d`` is the smallest ``t >= near`` (and ``<= far
    PERLIN_SLOPE_BOUND * |d|_1 * sum_o g^o f l^o`` times the half-length of its value at the
    segment's midpoint (and within ``[m_lo, m_hi]``), which bounds F. A segment
    whose bound stays on the known side of T holds no crossing and is skipped whole (the next one
-   twice as long); otherwise it is halved, down to the sampling step ``h``, where the field is
-   sampled. Far from the surface a ray costs a few bounds; near it, it is sampled every ``h``.
+   twice as long); otherwise it is halved, down to ``h / POCKET_SPLIT`` (256), where the field
+   is sampled. Far from the surface a ray costs a few bounds; near it, the segments that clear
+   T shrink with the distance of F from T, as sphere tracing's steps do.
 4. bisects the first bracketed sign change of ``F - T`` (``bisect_iters`` halvings of a
    bracket no longer than ``h``; with the default 52 the bracket reaches the spacing of doubles).
 
-Only a sign change between two samples ``h`` apart is seen: a tangential touch, or a pocket
-thinner than ``h`` that a segment bound could not rule out, is not a hit (FIELD.md allows the
-first; the second is what ``h`` controls). The default ``h`` is 1/64 of the smallest feature
+Only a sign change between two samples is seen: a tangential touch, or a pocket thinner than
+``h / 256`` that a segment bound could not rule out, is not a hit (FIELD.md allows the first;
+the second is what ``h`` controls). A grazing ray through the waist of two blobs, inside for
+a few ``h`` with ``F - T`` at most 2e-5, is a hit. The default ``h`` is 1/64 of the smallest feature
 length: the smallest radius (times ``min(1, 2/sqrt(b))`` for blinn, times ``min(1,
 sqrt(s_min m_hi / T))`` for inverse_square, the isolated-vertex radius), and the finest noise
 wavelength ``1 / (f max(1, l^(O-1)))`` when there is noise.
@@ -77,6 +79,8 @@ from .scene import Falloff, Scene
 EXACT_CUT = 1e-20
 #: Default sampling steps per feature length (see the module docstring).
 SAMPLES_PER_FEATURE = 64
+#: A segment whose bound cannot clear T is halved down to h / POCKET_SPLIT before it is sampled.
+POCKET_SPLIT = 256
 #: Upper bound on vertex-ray (or vertex-point) pairs held at once; about 8 MB per temporary.
 _PAIR_BUDGET = 1 << 20
 _INV_SQ_FLOOR = 1e-12
@@ -558,6 +562,7 @@ class _RayCaster:
         rt, counts = self.terms(d, *terms)
         n = d.shape[0]
         h, T = self.h, self.T
+        h_min = h / POCKET_SPLIT
         t_lo, t_hi = self.interval(rt, counts)
         evals = np.zeros(n, dtype=np.int64)
         t_hit = np.full(n, np.nan)
@@ -599,9 +604,12 @@ class _RayCaster:
             t0 = t[act]
             seg = np.minimum(length[act], t_hi[act] - t0)
             t1 = np.minimum(t0 + seg, t_hi[act])
-            # Segments of at most h are sampled at their far end (a bound over [t1, t1] is the
-            # value there); longer ones are skipped whole when their bound clears T, else halved.
-            dense = seg <= h
+            # Segments of at most h / POCKET_SPLIT are sampled at their far end (a bound over
+            # [t1, t1] is the value there); longer ones are skipped whole when their bound
+            # clears T, else halved. So a pocket thinner than h is still found unless it is
+            # thinner than h / POCKET_SPLIT, and a sample every h is taken only where the bound
+            # cannot clear T: the step adapts to the distance from T, as sphere tracing does.
+            dense = seg <= h_min
             lo, hi = self.bounds(rays, np.where(dense, t1, t0), t1)
             evals[act] += 1
             ins = inside[act]
@@ -613,7 +621,7 @@ class _RayCaster:
             advance = clear | stepped
             t[act[advance]] = t1[advance]
             length[act[clear]] *= 2.0
-            length[act[stepped]] = 2.0 * h
+            length[act[stepped]] = 2.0 * seg[stepped]
             length[act[halve]] = 0.5 * seg[halve]
             state[act[advance & (t1 >= t_hi[act])]] = DONE
             t_hit[act[on]] = t1[on]
