@@ -64,8 +64,18 @@
 #error "IM_BRICK must be in [2, 16]"
 #endif
 #define IM_BRICK_CORNERS ((IM_BRICK + 1) * (IM_BRICK + 1) * (IM_BRICK + 1))
-/* 32-bit words of a brick's alive-cell mask (one bit per cell, x fastest). */
+/* 32-bit words of a brick's alive-cell mask (one bit per cell, x fastest); the sign mask of the
+ * same size follows it. */
 #define IM_MASK_WORDS ((IM_BRICK * IM_BRICK * IM_BRICK + 31) / 32)
+
+/* Brick table entries of bricks without stored corners (slots are >= 0): the side of T the
+ * whole brick is on, so the ray's sign sequence runs on through it. */
+#define IM_SLOT_OUTSIDE (-1)
+#define IM_SLOT_INSIDE (-2)
+
+/* The true-field search around an interpolant root starts with a step of this many cells and
+ * doubles seven times (im_refine_true), so it reaches 127/32 ~ 4 cells on each side. */
+#define IM_SEARCH_STEP (1.0f / 32.0f)
 
 /* The grid's regula falsi on the true field stops once its bracket is this many cells long. */
 #define IM_REFINE_TOL 1e-3f

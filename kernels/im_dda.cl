@@ -47,17 +47,33 @@ inline float im_dda_exit(const im_dda_t *s)
     return fmin(s->t_max.x, fmin(s->t_max.y, s->t_max.z));
 }
 
-/* Moves to the next cell; returns 0 once it leaves [lo, hi]. Ties step one axis at a time
- * (the other cells of a corner crossing are visited with zero length). */
-inline int im_dda_step(im_dda_t *s, int3 lo, int3 hi)
+/* The axis (0, 1, 2) the next step crosses. Ties go to x, then y: one axis at a time, so the
+ * other cells of an edge or corner crossing are visited with zero length. */
+inline int im_dda_axis(const im_dda_t *s)
 {
     float tx = s->t_max.x, ty = s->t_max.y, tz = s->t_max.z;
-    if (tx <= ty && tx <= tz) {
-        s->t = tx; s->cell.x += s->step.x; s->t_max.x += s->t_delta.x;
-    } else if (ty <= tz) {
-        s->t = ty; s->cell.y += s->step.y; s->t_max.y += s->t_delta.y;
+    return (tx <= ty && tx <= tz) ? 0 : (ty <= tz ? 1 : 2);
+}
+
+/* 1 when the next step leaves [lo, hi]: the current cell is the last one the DDA visits. */
+inline int im_dda_last(const im_dda_t *s, int3 lo, int3 hi)
+{
+    int a = im_dda_axis(s);
+    int c = a == 0 ? s->cell.x + s->step.x : (a == 1 ? s->cell.y + s->step.y : s->cell.z + s->step.z);
+    int l = a == 0 ? lo.x : (a == 1 ? lo.y : lo.z), h = a == 0 ? hi.x : (a == 1 ? hi.y : hi.z);
+    return c < l || c > h;
+}
+
+/* Moves to the next cell; returns 0 once it leaves [lo, hi]. */
+inline int im_dda_step(im_dda_t *s, int3 lo, int3 hi)
+{
+    int a = im_dda_axis(s);
+    if (a == 0) {
+        s->t = s->t_max.x; s->cell.x += s->step.x; s->t_max.x += s->t_delta.x;
+    } else if (a == 1) {
+        s->t = s->t_max.y; s->cell.y += s->step.y; s->t_max.y += s->t_delta.y;
     } else {
-        s->t = tz; s->cell.z += s->step.z; s->t_max.z += s->t_delta.z;
+        s->t = s->t_max.z; s->cell.z += s->step.z; s->t_max.z += s->t_delta.z;
     }
     return all(s->cell >= lo) && all(s->cell <= hi);
 }

@@ -140,18 +140,21 @@ __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const 
     corners[gid] = im_field(&fld, p) - threshold;
 }
 
-/* alive[k] = 1 when brick k's corners are not all of one sign (then some cell's are not), and
- * masks[k] holds one bit per cell of brick k: set when that cell's 8 corners differ in sign. */
+/* Per kept brick k: alive[k] = 1 when its corners are not all of one sign, else the side of T
+ * they are all on (0: outside, 2: inside). masks holds 2 * IM_MASK_WORDS words per brick, one
+ * bit per cell: first "alive" (the cell's 8 corners differ in sign), then "inside" (its first
+ * corner is > 0: for a cell that is not alive, the side of T of all of it). */
 __kernel void im_alive_bricks(__global const float *corners, const int n, __global uchar *alive,
                               __global uint *masks)
 {
     int k = get_global_id(0);
     if (k >= n) return;
     __global const float *c = corners + (size_t)k * IM_BRICK_CORNERS;
+    __global uint *m = masks + (size_t)k * 2 * IM_MASK_WORDS;
     const int E = IM_BRICK + 1;
-    uint any = 0;
+    uint any = 0, all_in = ~0u;
     for (int w = 0; w < IM_MASK_WORDS; ++w) {
-        uint bits = 0;
+        uint bits = 0, signs = 0;
         for (int b = 0; b < 32; ++b) {
             int cell = w * 32 + b;
             if (cell >= IM_BRICK * IM_BRICK * IM_BRICK) break;
@@ -163,58 +166,39 @@ __kernel void im_alive_bricks(__global const float *corners, const int n, __glob
                 if (v > 0.0f) pos = 1; else neg = 1;
             }
             if (pos & neg) bits |= 1u << b;
+            if (c[base] > 0.0f) signs |= 1u << b; else all_in = 0u;
         }
-        masks[(size_t)k * IM_MASK_WORDS + w] = bits;
+        m[w] = bits;
+        m[IM_MASK_WORDS + w] = signs;
         any |= bits;
     }
-    alive[k] = any != 0;
+    alive[k] = any != 0 ? 1 : (all_in ? 2 : 0);
 }
 
-/* Marches the trilinear interpolant of one alive cell over [ta, tb]; returns the hit t or -1. */
-inline float im_march_cell(const im_field_t *fld, im_ray_t r, const float c[8], float3 cell_lo,
-                           float inv_cell, float ta, float tb, int substeps, int bisect_iters,
-                           int refine_iters, int *cost)
+/* A crossing at th, the ray having been on side `before` until then: moved to the true field's
+ * root, or -1 when that search finds the crossing spurious. */
+inline float im_grid_hit(const im_field_t *fld, im_ray_t r, float th, int before, float cell,
+                         float t_min, int refine_iters, int *cost)
 {
-#define IM_TRI(t) im_trilerp(c, clamp((im_at(r, (t)) - cell_lo) * inv_cell, 0.0f, 1.0f))
-    float fa = IM_TRI(ta);
-    float sa = ta;
-    ++*cost;
-    for (int k = 1; k <= substeps; ++k) {
-        float sb = k == substeps ? tb : mix(ta, tb, (float)k / (float)substeps);
-        float fb = IM_TRI(sb);
-        ++*cost;
-        if ((fa > 0.0f) != (fb > 0.0f)) {
-            /* bisection on the interpolant */
-            float lo = sa, hi = sb;
-            int in_lo = fa > 0.0f;
-            for (int it = 0; it < bisect_iters; ++it) {
-                float m = 0.5f * (lo + hi);
-                if ((IM_TRI(m) > 0.0f) == in_lo) lo = m; else hi = m;
-            }
-            *cost += bisect_iters;
-            float t = 0.5f * (lo + hi);
-            if (refine_iters == 0)
-                return t;
-            t = im_refine_true(fld, r, t, in_lo, 0.5f * (sb - sa), refine_iters,
-                               IM_REFINE_TOL / inv_cell, cost);
-            if (t >= 0.0f)
-                return t;
-            /* F has no crossing near the interpolant's: a spurious one (the interpolant
-             * overshoots T next to steep values); the ray goes on */
-        }
-        fa = fb;
-        sa = sb;
-    }
-    return -1.0f;
-#undef IM_TRI
+    if (refine_iters == 0)
+        return th;
+    return im_refine_true(fld, r, th, before, IM_SEARCH_STEP * cell, t_min, refine_iters,
+                          IM_REFINE_TOL * cell, cost);
 }
 
-/* The grid method, one work-item per pixel of rows [row0, row0 + global_size(1)). */
+/* The grid method, one work-item per pixel of rows [row0, row0 + global_size(1)).
+ *
+ * The ray carries one sign sequence of F - T through the whole lattice: `in` (-1 until known,
+ * 0 outside, 1 inside) is its side after the last cell or brick it crossed, whatever that was:
+ * an empty brick (its table entry tells the side), a cell without a crossing (its sign bit),
+ * or an alive cell (the sign of its interpolant at the cell's exit). A change of side between
+ * two of them (the interpolants of neighbouring cells differ by rounding on their shared face)
+ * is a crossing on the face; inside an alive cell the interpolant's exact first root is found.
+ * Cells split each brick's [t_in, t_out] with no gap: the last cell ends where the brick does. */
 __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, const int4 bdims,
                              __global const int *brick_table, __global const float *corners,
-                             __global const uint *masks,
-                             const int substeps, const int bisect_iters, const int refine_iters,
-                             const float z_background, IM_OUT_ARGS)
+                             __global const uint *masks, const int bisect_iters,
+                             const int refine_iters, const float z_background, IM_OUT_ARGS)
 {
     int i = get_global_id(0), j = row0 + get_global_id(1);
     if (i >= width || j >= height) return;
@@ -229,43 +213,71 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
         im_dda_t bd;
         int3 blo = (int3)(0), bhi = bdims.xyz - 1;
         im_dda_init(&bd, r, t0, bsize, blo, bhi);
-        int guard = bdims.x + bdims.y + bdims.z + 3;
-        while (guard-- > 0) {
+        int in = -1;
+        for (int guard = bdims.x + bdims.y + bdims.z + 3; guard > 0; --guard) {
             float tb_out = fmin(im_dda_exit(&bd), t1);
             int slot = brick_table[(bd.cell.z * bdims.y + bd.cell.y) * bdims.x + bd.cell.x];
-            if (slot >= 0 && tb_out > bd.t) {
+            if (tb_out > bd.t && slot < 0) {
+                /* a brick without a stored corner is all on one side */
+                int side = slot == IM_SLOT_INSIDE;
+                if (in >= 0 && side != in)
+                    hit = im_grid_hit(&fld, r, bd.t, in, cell, t0, refine_iters, &cost);
+                in = side;
+            } else if (tb_out > bd.t) {
                 __global const float *bc = corners + (size_t)slot * IM_BRICK_CORNERS;
-                __global const uint *bm = masks + (size_t)slot * IM_MASK_WORDS;
+                __global const uint *bm = masks + (size_t)slot * 2 * IM_MASK_WORDS;
                 int3 clo = bd.cell * IM_BRICK, chi = clo + (IM_BRICK - 1);
                 im_dda_t cd;
                 im_dda_init(&cd, r, bd.t, cell, clo, chi);
                 for (int cguard = 3 * IM_BRICK + 3; cguard > 0; --cguard) {
-                    float tc_out = fmin(im_dda_exit(&cd), tb_out);
-                    int3 l = cd.cell - clo;
-                    int li = (l.z * IM_BRICK + l.y) * IM_BRICK + l.x;
-                    /* the alive mask spares the 8 corner loads of cells without a crossing */
-                    if (tc_out > cd.t && ((bm[li >> 5] >> (li & 31)) & 1u)) {
-                        const int E = IM_BRICK + 1;
-                        int base = (l.z * E + l.y) * E + l.x;
-                        float c[8] = {bc[base], bc[base + 1], bc[base + E], bc[base + E + 1],
-                                      bc[base + E * E], bc[base + E * E + 1],
-                                      bc[base + E * E + E], bc[base + E * E + E + 1]};
-                        int pos = 0, neg = 0;
-                        for (int k = 0; k < 8; ++k) {
-                            if (c[k] > 0.0f) pos = 1; else neg = 1;
-                        }
-                        if (pos & neg) {
-                            hit = im_march_cell(&fld, r, c, convert_float3(cd.cell) * cell,
-                                                inv_cell, cd.t, tc_out, substeps, bisect_iters,
-                                                refine_iters, &cost);
+                    int last = im_dda_exit(&cd) >= tb_out || im_dda_last(&cd, clo, chi);
+                    float tc_out = last ? tb_out : im_dda_exit(&cd);
+                    if (tc_out > cd.t) {
+                        int3 l = cd.cell - clo;
+                        int li = (l.z * IM_BRICK + l.y) * IM_BRICK + l.x;
+                        uint bit = 1u << (li & 31);
+                        if (bm[li >> 5] & bit) {
+                            const int E = IM_BRICK + 1;
+                            int base = (l.z * E + l.y) * E + l.x;
+                            float c[8] = {bc[base], bc[base + 1], bc[base + E], bc[base + E + 1],
+                                          bc[base + E * E], bc[base + E * E + 1],
+                                          bc[base + E * E + E], bc[base + E * E + E + 1]};
+                            float3 clow = convert_float3(cd.cell) * cell;
+                            float3 ua = clamp((im_at(r, cd.t) - clow) * inv_cell, 0.0f, 1.0f);
+                            float3 ub = clamp((im_at(r, tc_out) - clow) * inv_cell, 0.0f, 1.0f);
+                            float4 k = im_cell_cubic(c, ua, ub);
+                            ++cost;
+                            if (in < 0) in = k.x > 0.0f;
+                            /* at most three roots and a crossing on the entry face */
+                            float x0 = 0.0f;
+                            for (int root = 0; root < 4; ++root) {
+                                float after;
+                                float x = im_cubic_first_root(k, in, x0, bisect_iters, &after);
+                                if (x < 0.0f) break;
+                                hit = im_grid_hit(&fld, r, mix(cd.t, tc_out, x), in, cell, t0,
+                                                  refine_iters, &cost);
+                                if (hit >= 0.0f) break;
+                                /* spurious: the ray goes on, now on the interpolant's other side */
+                                in = !in;
+                                x0 = after;
+                            }
                             if (hit >= 0.0f) break;
+                            in = im_cubic_at(k, 1.0f) > 0.0f;
+                        } else {
+                            int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
+                            if (in >= 0 && side != in) {
+                                hit = im_grid_hit(&fld, r, cd.t, in, cell, t0, refine_iters,
+                                                  &cost);
+                                if (hit >= 0.0f) break;
+                            }
+                            in = side;
                         }
                     }
-                    if (tc_out >= tb_out || !im_dda_step(&cd, clo, chi)) break;
+                    if (last) break;
+                    im_dda_step(&cd, clo, chi);
                 }
-                if (hit >= 0.0f) break;
             }
-            if (tb_out >= t1 || !im_dda_step(&bd, blo, bhi)) break;
+            if (hit >= 0.0f || tb_out >= t1 || !im_dda_step(&bd, blo, bhi)) break;
         }
     }
     IM_WRITE_PIXEL(fld, r, hit, cost);

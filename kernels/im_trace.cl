@@ -1,5 +1,6 @@
-/* Root finding along a ray: bracketing by sign of (value - T), bisection on the grid's trilinear
- * interpolant, Illinois regula falsi on the true field F, and the default shading. */
+/* Root finding along a ray: the first root of the grid's trilinear interpolant in a cell (a
+ * cubic along the ray), Illinois regula falsi on the true field F, bisection for the marcher,
+ * and the default shading. */
 
 inline float3 im_at(im_ray_t r, float t) { return r.o + r.d * t; }
 
@@ -51,30 +52,118 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
     return (c >= a && c <= b) ? c : 0.5f * (a + b);
 }
 
-/* Moves the interpolant's root t to the true field's. The interpolant differs from F by up to
- * its interpolation error, so the true root may lie on either side of t and outside the
- * substep's bracket: search outward from t, doubling the step (first step `step`, six
- * doublings cover 64 times it), towards the side the sign of F at t points to, then polish
- * the bracket by regula falsi. Returns -1 if F shows no sign change nearby: the interpolant's
- * crossing is spurious (a sub-cell overshoot of the interpolant only). `before` is the sign (1 inside) of the ray before the crossing; the
- * polish stops once the bracket is shorter than `tol` (the secant inside it is then closer). */
+/* Moves an interpolant root t to the true field's. The interpolant differs from F by up to its
+ * interpolation error over the cell, so the true root may lie on either side of t, outside the
+ * cell's segment, by up to that error over the slope of F along the ray: the search window is
+ * sized in cells, never from the ray's segment in the cell (a ray that clips a cell's corner has
+ * a segment far shorter than the interpolant's error). From t it steps outward, doubling (first
+ * step `step`, seven doublings reach 127 times it), first towards the side the sign of F at t
+ * points to, then towards the other (F may have crossed and come back before t: a sliver), and
+ * polishes the first bracket found by regula falsi. The backward search stops at `t_min` (the
+ * ray's start). Returns -1 when F shows no sign change in either window: then the interpolant's
+ * crossing is spurious (it overshoots T where F only comes near it). `before` is the sign (1:
+ * inside) of the ray before the crossing; the polish stops once the bracket is shorter than `tol`. */
 inline float im_refine_true(const im_field_t *fld, im_ray_t r, float t, int before, float step,
-                            int iters, float tol, int *cost)
+                            float t_min, int iters, float tol, int *cost)
 {
     float gt = im_g(fld, r, t);
     ++*cost;
-    float dir = (gt > 0.0f) == before ? 1.0f : -1.0f;
-    float a = t, ga = gt;
-    for (int k = 0; k < 7; ++k) {
-        float b = t + dir * step;
-        float gb = im_g(fld, r, b);
-        ++*cost;
-        if ((gb > 0.0f) != (ga > 0.0f))
-            return dir > 0.0f ? im_illinois(fld, r, a, b, ga, gb, iters, tol, cost)
-                              : im_illinois(fld, r, b, a, gb, ga, iters, tol, cost);
-        a = b;
-        ga = gb;
-        step *= 2.0f;
+    float first = (gt > 0.0f) == before ? 1.0f : -1.0f;
+    for (int pass = 0; pass < 2; ++pass) {
+        float dir = pass == 0 ? first : -first;
+        float a = t, ga = gt, h = step, b = t;
+        for (int k = 0; k < 8; ++k) {
+            b = a + dir * h;
+            int at_start = dir < 0.0f && b <= t_min;
+            if (at_start) b = t_min;
+            float gb = im_g(fld, r, b);
+            ++*cost;
+            if ((gb > 0.0f) != (ga > 0.0f))
+                return dir > 0.0f ? im_illinois(fld, r, a, b, ga, gb, iters, tol, cost)
+                                  : im_illinois(fld, r, b, a, gb, ga, iters, tol, cost);
+            if (at_start) break;
+            a = b;
+            ga = gb;
+            h *= 2.0f;
+        }
+    }
+    return -1.0f;
+}
+
+/* The trilinear interpolant of one cell along the segment u(x) = ua + x (ub - ua), x in [0, 1],
+ * of its local coordinates, is a cubic c0 + c1 x + c2 x^2 + c3 x^3 (Marmitt et al. 2004).
+ * Corners c are x fastest; the segment's ends lie in [0,1]^3, so the coefficients are of the
+ * size of the corner values and the cubic is evaluated without cancellation in t. */
+inline float4 im_cell_cubic(const float c[8], float3 ua, float3 ub)
+{
+    float3 du = ub - ua;
+    /* along x: four lines A + B x, one per (y, z) edge */
+    float A[4], B[4];
+    for (int e = 0; e < 4; ++e) {
+        A[e] = mix(c[2 * e], c[2 * e + 1], ua.x);
+        B[e] = (c[2 * e + 1] - c[2 * e]) * du.x;
+    }
+    /* along y: two quadratics H0 + H1 x + H2 x^2, one per z face */
+    float H0[2], H1[2], H2[2];
+    for (int k = 0; k < 2; ++k) {
+        float a0 = A[2 * k], a1 = A[2 * k + 1], b0 = B[2 * k], b1 = B[2 * k + 1];
+        H0[k] = mix(a0, a1, ua.y);
+        H1[k] = mix(b0, b1, ua.y) + (a1 - a0) * du.y;
+        H2[k] = (b1 - b0) * du.y;
+    }
+    /* along z: the cubic */
+    return (float4)(mix(H0[0], H0[1], ua.z),
+                    mix(H1[0], H1[1], ua.z) + (H0[1] - H0[0]) * du.z,
+                    mix(H2[0], H2[1], ua.z) + (H1[1] - H1[0]) * du.z,
+                    (H2[1] - H2[0]) * du.z);
+}
+
+inline float im_cubic_at(float4 k, float x) { return k.x + x * (k.y + x * (k.z + x * k.w)); }
+
+/* The first x in [x0, 1] where the cubic k changes sign from the side `in` (1: > 0) that the
+ * ray carries into it, or -1; *after is then a point just past that root, on the other side.
+ * A side different from `in` at x0 is a crossing at x0 itself (at x0 = 0: on the cell's entry
+ * face). Otherwise [x0, 1] is cut at the cubic's extrema into monotonic pieces, each holding at
+ * most one root, and the first piece whose ends differ in side is bisected `iters` times, then
+ * closed by a secant step: a cell whose end values share a side but whose cubic dips across T
+ * between them is still found. */
+inline float im_cubic_first_root(float4 k, int in, float x0, int iters, float *after)
+{
+    float flo = im_cubic_at(k, x0);
+    *after = x0;
+    if ((flo > 0.0f) != in) return x0;
+    /* extrema: 3 c3 x^2 + 2 c2 x + c1 = 0 (stable quadratic formula), sorted */
+    float qa = 3.0f * k.w, qb = 2.0f * k.z, qc = k.y;
+    float e0 = 2.0f, e1 = 2.0f;
+    if (qa == 0.0f) {
+        if (qb != 0.0f) e0 = -qc / qb;
+    } else {
+        float disc = qb * qb - 4.0f * qa * qc;
+        if (disc >= 0.0f) {
+            float q = -0.5f * (qb + copysign(sqrt(disc), qb));
+            float x1 = q / qa, x2 = q != 0.0f ? qc / q : x1;
+            e0 = fmin(x1, x2);
+            e1 = fmax(x1, x2);
+        }
+    }
+    float lo = x0;
+    for (int piece = 0; piece < 3; ++piece) {
+        float hi = piece == 0 ? e0 : (piece == 1 ? e1 : 1.0f);
+        if (!(hi > lo && hi <= 1.0f)) continue; /* also drops NaN extrema */
+        float fhi = im_cubic_at(k, hi);
+        if ((fhi > 0.0f) != in) {
+            for (int it = 0; it < iters; ++it) {
+                float m = 0.5f * (lo + hi);
+                float fm = im_cubic_at(k, m);
+                if ((fm > 0.0f) == in) { lo = m; flo = fm; } else { hi = m; fhi = fm; }
+            }
+            *after = hi;
+            float d = fhi - flo;
+            float x = d != 0.0f ? lo - flo * (hi - lo) / d : 0.5f * (lo + hi);
+            return (x >= lo && x <= hi) ? x : 0.5f * (lo + hi);
+        }
+        lo = hi;
+        flo = fhi;
     }
     return -1.0f;
 }

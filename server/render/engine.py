@@ -11,8 +11,10 @@ Stages (each timed in :attr:`Frame.stats`):
 3. *corners*: F - T at the (IM_BRICK+1)^3 corners of each kept brick; bricks whose corners all
    share a sign are dropped from the brick table (they hold no alive cell).
 4. *render*: one work-item per pixel, in bands of rows so a render can be cancelled between
-   launches: a brick DDA, a cell DDA in occupied bricks, substeps over the trilinear
-   interpolant in alive cells, bisection, then regula falsi on the true F.
+   launches: a brick DDA, a cell DDA in occupied bricks, one sign sequence of F - T carried
+   through every brick and cell (empty bricks and cells without a crossing by their recorded
+   side), the exact first root of the trilinear interpolant (a cubic along the ray) in alive
+   cells, then regula falsi on the true F.
 
 The plain marching baseline (method "march") shares stage 1 and the field code, and marches F
 with a fixed step through the same bins.
@@ -32,7 +34,15 @@ import pyopencl as cl
 import pyopencl.cltypes as clt
 
 from . import prep as P
-from .program import BRICK, MASK_WORDS, BuiltProgram, KernelSpec, ProgramCache
+from .program import (
+    BRICK,
+    MASK_WORDS,
+    SLOT_INSIDE,
+    SLOT_OUTSIDE,
+    BuiltProgram,
+    KernelSpec,
+    ProgramCache,
+)
 from .scene import Camera, Channel, Falloff, Scene
 
 FLT_MAX = float(np.finfo(np.float32).max)
@@ -79,13 +89,13 @@ class GridState:
 
     lattice: P.Lattice
     bins: P.Bins
-    table: np.ndarray  # (nbz, nby, nbx) int32 slot or -1
+    table: np.ndarray  # (nbz, nby, nbx) int32 slot, or SLOT_OUTSIDE / SLOT_INSIDE
     kept: np.ndarray  # (K,3) bricks whose corners were evaluated
     alive: np.ndarray  # (K,) bool
     visited: int  # boxes (octree) or bricks (vertex front) classified
     waves: int  # octree levels or breadth-first waves
     corners_dev: cl.Buffer | None
-    masks_dev: cl.Buffer | None  # per kept brick, one bit per cell that holds a crossing
+    masks_dev: cl.Buffer | None  # per stored brick: alive-cell bits, then inside-cell bits
 
 
 def list_devices() -> list[dict[str, str | bool]]:
@@ -300,6 +310,7 @@ class Renderer:
         visited = 0
         levels = 0
         kept = np.zeros((0, 3), dtype=np.int64)
+        inside: list[tuple[np.ndarray, int]] = []  # (boxes, bricks per box edge) with F > T
         for level in range(top, -1, -1):
             if cancel is not None and cancel():
                 raise RenderCancelled("cancelled during grid preparation")
@@ -316,8 +327,10 @@ class Renderer:
             visited += frontier.shape[0]
             levels += 1
             crossing = frontier[cls == 2]
+            inside.append((frontier[cls == 1], span))
             if level == 0:
-                kept = self._split_bricks(built, fargs, prep, lat, bins, crossing)
+                kept, deep = self._split_bricks(built, fargs, prep, lat, bins, crossing)
+                inside.append((deep, 1))
                 visited += 8 * crossing.shape[0]
                 levels += 1
                 break
@@ -325,7 +338,7 @@ class Renderer:
             frontier = child[np.all(child * (span // 2) < nb, axis=1)]
             if frontier.shape[0] == 0:
                 break
-        return self._corners(built, fargs, lat, bins, kept, visited, levels)
+        return self._corners(built, fargs, lat, bins, kept, inside, visited, levels)
 
     def _split_bricks(
         self,
@@ -335,18 +348,19 @@ class Renderer:
         lat: P.Lattice,
         bins: P.Bins,
         bricks: np.ndarray,
-    ) -> np.ndarray:
-        """The bricks of which at least one half-size octant may hold surface. A sum of per-vertex
-        bounds over a whole brick is loose (each term at its own nearest point): testing the 8
-        octants costs 8 bound sums per brick and spares the (IM_BRICK+1)^3 field evaluations of
-        bricks that only the coarse test kept (half of them for a dense inverse_square cloud)."""
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The bricks of which at least one half-size octant may hold surface, and those whose 8
+        octants are all inside. A sum of per-vertex bounds over a whole brick is loose (each
+        term at its own nearest point): testing the 8 octants costs 8 bound sums per brick and
+        spares the (IM_BRICK+1)^3 field evaluations of bricks that only the coarse test kept
+        (half of them for a dense inverse_square cloud)."""
         if bricks.shape[0] == 0:
-            return bricks
+            return bricks, bricks
         oct_ = (bricks[:, None, :] * 2 + P.CHILDREN[None]).reshape(-1, 3)
         cls = self._classify(
             built, fargs, oct_, lat.brick_size / 2, bins.bin_bricks * 2, prep.noise_range
-        )
-        return bricks[(cls.reshape(-1, 8) == 2).any(axis=1)]
+        ).reshape(-1, 8)
+        return bricks[(cls == 2).any(axis=1)], bricks[(cls == 1).all(axis=1)]
 
     def _front_vertex(
         self,
@@ -367,6 +381,7 @@ class Renderer:
 
         frontier = P.seed_bricks(prep, lat)
         kept: list[np.ndarray] = []
+        inside: list[tuple[np.ndarray, int]] = []
         waves = 0
         n_visited = 0
         while frontier.shape[0]:
@@ -379,6 +394,7 @@ class Renderer:
                 built, fargs, frontier, lat.brick_size, bins.bin_bricks, prep.noise_range
             )
             kept.append(frontier[cls == 2])
+            inside.append((frontier[cls == 1], 1))
             opened = frontier[cls >= 1]
             nxt = (opened[:, None, :] + P.NEIGHBOURS[None, :, :]).reshape(-1, 3)
             nxt = nxt[np.all((nxt >= 0) & (nxt < nb), axis=1)]
@@ -388,7 +404,7 @@ class Renderer:
                 [ids % nb[0], (ids // nb[0]) % nb[1], ids // (nb[0] * nb[1])], axis=1
             )
         kept_arr = np.concatenate(kept) if kept else np.zeros((0, 3), dtype=np.int64)
-        return self._corners(built, fargs, lat, bins, kept_arr, n_visited, waves)
+        return self._corners(built, fargs, lat, bins, kept_arr, inside, n_visited, waves)
 
     def _corners(
         self,
@@ -397,11 +413,25 @@ class Renderer:
         lat: P.Lattice,
         bins: P.Bins,
         kept: np.ndarray,
+        inside: list[tuple[np.ndarray, int]],
         n_visited: int,
         waves: int,
     ) -> GridState:
+        """Corner values of the kept bricks, and the brick table the render walks: a slot for
+        each brick with an alive cell, else the side of T the whole brick is on (the front's
+        interior boxes and kept bricks whose corners are all > 0 are SLOT_INSIDE)."""
         nb = lat.bricks
-        table = np.full(nb[2] * nb[1] * nb[0], -1, dtype=np.int32)
+        nbv = np.asarray(nb, dtype=np.int64)
+        table = np.full(nb[2] * nb[1] * nb[0], SLOT_OUTSIDE, dtype=np.int32)
+        for boxes, span in inside:
+            if boxes.shape[0] == 0:
+                continue
+            offs = np.stack(
+                np.meshgrid(*(np.arange(span),) * 3, indexing="ij"), axis=-1
+            ).reshape(-1, 3)
+            b = (boxes[:, None, :] * span + offs[None]).reshape(-1, 3)
+            b = b[np.all(b < nbv, axis=1)]
+            table[(b[:, 2] * nb[1] + b[:, 1]) * nb[0] + b[:, 0]] = SLOT_INSIDE
         k = kept.shape[0]
         corners_dev = masks_dev = None
         alive = np.zeros(k, dtype=bool)
@@ -421,14 +451,15 @@ class Renderer:
                 corners_dev,
             )
             alive_dev = self._out(k)
-            masks_dev = self._out(4 * k * MASK_WORDS)
+            masks_dev = self._out(4 * k * 2 * MASK_WORDS)
             built.kernels["im_alive_bricks"](
                 self.queue, (k,), None, corners_dev, np.int32(k), alive_dev, masks_dev
             )
             alive8 = np.empty(k, dtype=np.uint8)
             cl.enqueue_copy(self.queue, alive8, alive_dev)
-            alive = alive8.astype(bool)
+            alive = alive8 == 1
             ids = (kept[:, 2] * nb[1] + kept[:, 1]) * nb[0] + kept[:, 0]
+            table[ids[alive8 == 2]] = SLOT_INSIDE
             table[ids[alive]] = np.nonzero(alive)[0].astype(np.int32)
         return GridState(
             lattice=lat,
@@ -615,7 +646,6 @@ class Renderer:
                 self._buf(grid.table.ravel()),
                 corners,
                 masks,
-                np.int32(rs.grid.substeps),
                 np.int32(rs.bisect_iters),
                 np.int32(rs.refine_iters),
                 np.float32(rs.z_background),

@@ -28,6 +28,10 @@ FALLOFF_IDS = {
 #: Cells along each edge of a brick (IM_BRICK), and the words of its alive-cell mask.
 BRICK = 8
 MASK_WORDS = (BRICK**3 + 31) // 32
+#: Brick table entries of bricks without stored corners: the side of T the whole brick is on
+#: (IM_SLOT_OUTSIDE / IM_SLOT_INSIDE of im_config.h).
+SLOT_OUTSIDE = -1
+SLOT_INSIDE = -2
 
 
 def kernel_dir() -> Path:

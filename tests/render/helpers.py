@@ -35,12 +35,20 @@ class Comparison:
     depth_p99: float
     depth_max: float
     normal_p99_deg: float | None
+    #: FIELD.md section 8: coverage disagreements plus covered pixels off by > 1e-3 of the size
+    gross: int
+    wrong_depth: int  # the second part: both cover, depth off by more than GROSS_DEPTH
+
+
+#: depth error (relative to the scene size) beyond which a covered pixel is gross
+GROSS_DEPTH = 1e-3
 
 
 def compare(frame: Frame, ref: ReferenceImage, size: float) -> Comparison:
     a = frame.channels["A"] > 0.5
     both = a & ref.hit
     derr = np.abs(frame.channels["Z"][both].astype(np.float64) - ref.depth[both]) / size
+    wrong_depth = int(np.sum(derr > GROSS_DEPTH))
     nerr = None
     if "N.X" in frame.channels and both.any():
         n = np.stack([frame.channels[f"N.{c}"] for c in "XYZ"], -1)[both].astype(np.float64)
@@ -56,6 +64,8 @@ def compare(frame: Frame, ref: ReferenceImage, size: float) -> Comparison:
         depth_p99=float(np.percentile(derr, 99)) if derr.size else 0.0,
         depth_max=float(derr.max()) if derr.size else 0.0,
         normal_p99_deg=nerr,
+        gross=int(np.sum(a != ref.hit)) + wrong_depth,
+        wrong_depth=wrong_depth,
     )
 
 
