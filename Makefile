@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: run test test-slow test-all bench bench-jobs report report-smoke lint clean venv
+.PHONY: run test test-slow test-all bench bench-jobs report report-smoke mutants lint clean venv
 
 venv: $(STAMP)
 
@@ -41,6 +41,10 @@ report: $(STAMP)
 
 report-smoke: $(STAMP)
 	$(PY) bench/report.py --smoke --out bench/results/tmp/report-smoke
+
+# mutation check of the grid's completeness tests (bench/mutants.py); not part of `make test`
+mutants: $(STAMP)
+	$(PY) bench/mutants.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check server client tests bench
