@@ -1155,8 +1155,9 @@ components:
           title: Up
           type: array
         fov_y_deg:
+          description: vertical field of view in degrees, 0.001 <= fov_y_deg < 180
           exclusiveMaximum: 180
-          exclusiveMinimum: 0
+          minimum: 0.001
           title: Fov Y Deg
           type: number
         width:
@@ -1350,7 +1351,8 @@ components:
         falloff:
           $ref: '#/components/schemas/Falloff'
         threshold:
-          exclusiveMinimum: 0
+          description: the iso-value T of the surface F = T, at least 1e-30
+          minimum: 1.0e-30
           title: Threshold
           type: number
         sharpness:
@@ -1891,22 +1893,28 @@ components:
           type: array
         radius:
           anyOf:
-          - minimum: 1.0e-15
+          - maximum: 1000000000000000.0
+            minimum: 1.0e-15
             type: number
           - items:
+              maximum: 1000000000000000.0
               minimum: 1.0e-15
               type: number
             type: array
-          description: support radius R >= 1e-15, one number or one per vertex
+          description: support radius R, 1e-15 <= R <= 1e15, one number or one per vertex
           title: Radius
         strength:
           anyOf:
-          - type: number
+          - maximum: 1.0e+20
+            minimum: -1.0e+20
+            type: number
           - items:
+              maximum: 1.0e+20
+              minimum: -1.0e+20
               type: number
             type: array
           default: 1.0
-          description: strength s (any sign), one number or one per vertex
+          description: strength s (any sign, |s| <= 1e20), one number or one per vertex
           title: Strength
       required:
       - vertices

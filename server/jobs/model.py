@@ -20,12 +20,18 @@ import math
 import typing
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from ..render.scene import Scene
 
 #: frames one job may hold (also a service setting, which may only lower it)
 MAX_FRAMES = 100_000
+
+#: tokens a track's JSON pointer may have. The deepest scene member is 4 deep
+#: (/field/noise/offset/0); each token nests the track's patch one level deeper, and the merge
+#: and validation of a frame recurse once per level.
+MAX_POINTER_DEPTH = 16
 
 Json = Any
 
@@ -71,11 +77,38 @@ def _integer_field(parts: list[str]) -> bool:
     return False
 
 
+def _finite_numbers(value: Json) -> Json:
+    """``value`` if every number in it is a finite float64 (JSON allows 1e400 and huge integers;
+    the job document's parser reads NaN and Infinity too); a ``finite_number`` error if not."""
+    if isinstance(value, list):
+        for item in value:
+            _finite_numbers(item)
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise PydanticCustomError("finite_number", "Input should be a finite number")
+    elif isinstance(value, int) and not isinstance(value, bool):
+        try:
+            float(value)
+        except OverflowError:
+            raise PydanticCustomError(
+                "finite_number", "Input should be a finite number (this integer overflows a float)"
+            ) from None
+    return value
+
+
+def _between(a: float, b: float, t: float) -> float:
+    """a + (b - a) t for t in [0, 1], finite for any finite ends: b - a overflows for ends of
+    opposite sign past half the float range, and rounding may step just outside [a, b]."""
+    v = a + (b - a) * t
+    if not math.isfinite(v):
+        v = a * (1.0 - t) + b * t
+    return min(max(v, min(a, b)), max(a, b))
+
+
 def _lerp(a: Json, b: Json, t: float, where: str, integer: bool = False) -> Json:
     if isinstance(a, bool) or isinstance(b, bool):
         raise ValueError(f"{where}: 'from' and 'to' must be numbers or arrays of numbers")
     if isinstance(a, (int, float)) and isinstance(b, (int, float)):
-        v = a + (b - a) * t
+        v = _between(float(a), float(b), t)
         # An integer member (camera.width, octaves) gets integers, rounded half up; any other
         # gets floats, whether its ends were written 1 or 1.0 (JSON does not tell them apart).
         return math.floor(v + 0.5) if integer else float(v)
@@ -97,9 +130,26 @@ class Track(_Model):
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
+    @field_validator("path")
+    @classmethod
+    def _pointer(cls, path: str) -> str:
+        depth = len(_pointer_parts(path))
+        if depth > MAX_POINTER_DEPTH:
+            raise PydanticCustomError(
+                "pointer_too_deep",
+                "the pointer has {depth} tokens; no scene member is that deep (at most "
+                "{max_length})",
+                {"depth": depth, "max_length": MAX_POINTER_DEPTH},
+            )
+        return path
+
+    @field_validator("from_", "to")
+    @classmethod
+    def _finite(cls, value: Json) -> Json:
+        return _finite_numbers(value)
+
     @model_validator(mode="after")
     def _shapes(self) -> Track:
-        _pointer_parts(self.path)
         _lerp(self.from_, self.to, 0.0, self.path)
         return self
 

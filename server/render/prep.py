@@ -29,6 +29,10 @@ MAX_BINS = 4_000_000
 #: noise cell and the pattern they draw is no longer the one FIELD.md defines.
 NOISE_CELLS_LIMIT = float(1 << 22)
 
+#: widest box (world units along an axis) the kernels work in. They square float32 local
+#: coordinates (|p - v|^2), and FLT_MAX is 3.4e38; a wider one is refused, never drawn as NaN.
+MAX_BOX_EXTENT = 1.0e18
+
 
 class UnrenderableScene(ValueError):
     """A valid scene the renderer cannot draw correctly: refused, never drawn wrong.
@@ -50,7 +54,8 @@ class FieldPrep:
     inv_r2: np.ndarray  # (N,) 1 / R^2
     strength: np.ndarray  # (N,)
     q_cut: np.ndarray  # (N,) the term is 0 for q >= q_cut
-    support: np.ndarray  # (N,) world radius of the (cut) support: R sqrt(q_cut)
+    support: np.ndarray  # (N,) world radius of the (cut) support: R sqrt(q_cut), or less where
+    # that reaches far past the box (what the bins need: which of them the term can reach)
     box_lo: np.ndarray  # (3,) local: the box that holds every point where F >= T
     box_hi: np.ndarray  # (3,)
     noise_range: tuple[float, float]  # bounds of the noise factor 1 + a fbm
@@ -69,12 +74,14 @@ def prepare_field(scene: Scene) -> FieldPrep:
     eps = scene.render.tail_cutoff
     fall = fld.falloff
 
-    if fall.compact:
-        q_cut = np.ones_like(st)
-    elif fall is Falloff.blinn:
-        q_cut = np.log(np.maximum(np.abs(st) / (eps * T), 1.0)) / fld.sharpness
-    else:
-        q_cut = np.abs(st) / (eps * T)
+    # eps * T may underflow and the quotient overflow: an infinite q_cut only means "no cut"
+    with np.errstate(divide="ignore", over="ignore"):
+        if fall.compact:
+            q_cut = np.ones_like(st)
+        elif fall is Falloff.blinn:
+            q_cut = np.log(np.maximum(np.abs(st) / (eps * T), 1.0)) / fld.sharpness
+        else:
+            q_cut = np.abs(st) / (eps * T)
     alive = q_cut > 0
     pos, rad, st, q_cut = pos[alive], rad[alive], st[alive], q_cut[alive]
 
@@ -91,7 +98,9 @@ def prepare_field(scene: Scene) -> FieldPrep:
         reach = rad * math.sqrt(max(math.log(ratio), 0.0) / fld.sharpness) if ratio > 1 else 0 * rad
     else:
         reach = rad * math.sqrt(ratio)
-    reach = np.minimum(reach, rad * np.sqrt(q_cut))
+    with np.errstate(over="ignore"):
+        cut_support = rad * np.sqrt(q_cut)
+    reach = np.minimum(reach, cut_support)
     in_box = can_inside & (reach > 0)
     # k <= 1 everywhere except for inverse_square, whose centres are singular
     empty = (ratio <= 1.0 and fall is not Falloff.inverse_square) or not bool(in_box.any())
@@ -104,23 +113,71 @@ def prepare_field(scene: Scene) -> FieldPrep:
     else:
         wlo = (pos[in_box] - reach[in_box, None]).min(axis=0)
         whi = (pos[in_box] + reach[in_box, None]).max(axis=0)
+        extent = float(np.max(whi - wlo))
+        if not extent <= MAX_BOX_EXTENT:  # NaN and inf included
+            raise _box_too_wide(scene, pos[in_box], rad[in_box], st[in_box], ratio, extent)
         origin = wlo
         lo, hi = np.zeros(3), whi - wlo
         if fld.noise is not None:
             _check_noise_resolution(fld.noise, float(np.max(hi)))
+    local = pos - origin
+    # A support past every point of the box need only reach the box: the bins hold the term
+    # everywhere either way, while a huge one (a tiny tail_cutoff: 1e150, or inf) would
+    # overflow the bins' integer index ranges and leave the term out of all but one bin.
+    far = np.sqrt((np.maximum(np.abs(local - lo), np.abs(local - hi)) ** 2).sum(axis=1))
     return FieldPrep(
         origin=origin,
-        pos=pos - origin,
+        pos=local,
         inv_r2=1.0 / rad**2,
         strength=st,
         q_cut=q_cut,
-        support=rad * np.sqrt(q_cut),
+        support=np.minimum(cut_support, 2.0 * far + rad),
         box_lo=lo,
         box_hi=hi,
         noise_range=(nlo, nhi),
         empty=empty,
         seeds=pos[can_inside] - origin,
     )
+
+
+def _box_too_wide(
+    scene: Scene, pos: np.ndarray, rad: np.ndarray, st: np.ndarray, ratio: float, extent: float
+) -> UnrenderableScene:
+    """The refusal of a field whose box (of the vertices ``pos`` that bound it) is wider than
+    MAX_BOX_EXTENT, naming the knob that shrinks it and the value that makes it fit.
+
+    Each vertex's reach h_i must satisfy 2 h_i + (the vertices' own spread) <= MAX_BOX_EXTENT.
+    inverse_square reaches R sqrt(min(S, |s| / eps) / T) (S = ratio T): T >= R^2 min(...) / h^2.
+    blinn reaches R sqrt(min(ln ratio, ln(|s| / (eps T))) / b): b >= R^2 ln(...) / h^2."""
+    fld = scene.field
+    T, eps = fld.threshold, scene.render.tail_cutoff
+    spread = float(np.max(pos.max(axis=0) - pos.min(axis=0)))
+    h2 = ((MAX_BOX_EXTENT - spread) / 2.0) ** 2
+    wide = (
+        f"the surface's bounding box would be {extent:.4g} units across, over the "
+        f"{MAX_BOX_EXTENT:g} that the kernels' float32 local frame holds"
+    )
+    with np.errstate(divide="ignore", over="ignore"):
+        if fld.falloff is Falloff.inverse_square:
+            need = float(np.max(rad**2 * np.minimum(ratio * T, np.abs(st) / eps) / h2))
+            need *= 1.0 + 1e-9
+            return UnrenderableScene(
+                "field.threshold",
+                f"field.threshold = {T:g} is too small for these strengths and radii: {wide}; "
+                f"raise field.threshold to at least {need:.6g} (or lower mesh.strength or "
+                "mesh.radius)",
+                need,
+            )
+        if fld.falloff is Falloff.blinn:
+            logs = np.minimum(math.log(ratio), np.log(np.abs(st) / (eps * T)))
+            need = float(np.max(rad**2 * np.maximum(logs, 0.0) / h2)) * (1.0 + 1e-9)
+            return UnrenderableScene(
+                "field.sharpness",
+                f"field.sharpness = {fld.sharpness:g} is too small for these radii: {wide}; "
+                f"raise field.sharpness to at least {need:.6g} (or lower mesh.radius)",
+                need,
+            )
+    return UnrenderableScene("mesh.radius", f"mesh.radius: {wide}", MAX_BOX_EXTENT)
 
 
 def _check_noise_resolution(noise: Noise, extent: float) -> None:

@@ -28,6 +28,18 @@ Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
 MAX_COORD = 1.0e8
 #: Smallest radius accepted: 1 / R^2 must stay a finite float32 (and a normal one).
 MIN_RADIUS = 1.0e-15
+#: Largest radius accepted: R^2, and the local coordinates of the box it spans, stay far inside
+#: float32 (and 1 / R^2 a normal float32).
+MAX_RADIUS = 1.0e15
+#: Largest |strength|: the kernels sum s k(q) over up to a million vertices, times the noise
+#: factor, in float32 (FLT_MAX is 3.4e38).
+MAX_STRENGTH = 1.0e20
+#: Smallest threshold: the kernels compare F with T in float32, where anything under 1.2e-38
+#: is subnormal or zero (a 5e-324 threshold would be 0 there, and every point inside).
+MIN_THRESHOLD = 1.0e-30
+#: Narrowest vertical field of view, degrees: the projection divides by tan(fov_y / 2), and the
+#: float32 ray directions of adjacent pixels stop differing long before tan underflows.
+MIN_FOV_Y_DEG = 1.0e-3
 
 
 class _Model(BaseModel):
@@ -64,15 +76,20 @@ def _check_vec(v: Vec3, what: str) -> Vec3:
     return v
 
 
+Radius = Annotated[float, Field(ge=MIN_RADIUS, le=MAX_RADIUS, allow_inf_nan=False)]
+Strength = Annotated[float, Field(ge=-MAX_STRENGTH, le=MAX_STRENGTH, allow_inf_nan=False)]
+
+
 class Mesh(_Model):
     """The base mesh: vertices with a support radius and a strength each (or one for all)."""
 
     vertices: list[Vec3] = Field(min_length=1, description="vertex positions, world units")
-    radius: Annotated[float, Field(ge=MIN_RADIUS, allow_inf_nan=False)] | list[
-        Annotated[float, Field(ge=MIN_RADIUS, allow_inf_nan=False)]
-    ] = Field(description="support radius R >= 1e-15, one number or one per vertex")
-    strength: FiniteFloat | list[FiniteFloat] = Field(
-        default=1.0, description="strength s (any sign), one number or one per vertex"
+    radius: Radius | list[Radius] = Field(
+        description="support radius R, 1e-15 <= R <= 1e15, one number or one per vertex"
+    )
+    strength: Strength | list[Strength] = Field(
+        default=1.0,
+        description="strength s (any sign, |s| <= 1e20), one number or one per vertex",
     )
 
     @field_validator("vertices")
@@ -132,7 +149,9 @@ class FieldSpec(_Model):
     """The density field: one falloff for all vertices, a threshold, optional noise."""
 
     falloff: Falloff
-    threshold: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    threshold: Annotated[float, Field(ge=MIN_THRESHOLD, allow_inf_nan=False)] = Field(
+        description="the iso-value T of the surface F = T, at least 1e-30"
+    )
     sharpness: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)] = Field(
         default=4.0, description="Blinn's b in exp(-b q); used by the blinn falloff only"
     )
@@ -145,7 +164,9 @@ class Camera(_Model):
     position: Vec3
     look_at: Vec3
     up: Vec3 = (0.0, 1.0, 0.0)
-    fov_y_deg: Annotated[float, Field(gt=0, lt=180, allow_inf_nan=False)]
+    fov_y_deg: Annotated[float, Field(ge=MIN_FOV_Y_DEG, lt=180, allow_inf_nan=False)] = Field(
+        description="vertical field of view in degrees, 0.001 <= fov_y_deg < 180"
+    )
     width: Annotated[int, Field(ge=1, le=65536)]
     height: Annotated[int, Field(ge=1, le=65536)]
     near: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0

@@ -37,7 +37,7 @@ def _parts(doc: dict | str, mesh: bytes | None = None) -> dict:
         ({"camera.width": 70000}, "camera.width", 65536),
         ({"camera.height": 0}, "camera.height", 1),
         ({"camera.fov_y_deg": 180}, "camera.fov_y_deg", 180),
-        ({"field.threshold": -1}, "field.threshold", 0),
+        ({"field.threshold": -1}, "field.threshold", 1e-30),
         ({"field.noise.octaves": 13}, "field.noise.octaves", 12),
         ({"render.grid.resolution": 2}, "render.grid.resolution", 4),
         ({"mesh.radius": [0.7, -1.0]}, "mesh.radius.1", 1e-15),

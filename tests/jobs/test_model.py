@@ -169,3 +169,47 @@ def test_frame_scenes_validates_strictly_like_the_render_endpoint() -> None:
 def test_frame_scenes_gives_every_frame_in_order() -> None:
     doc = _job(animate={"count": 4, "tracks": [{"path": "/camera/height", "from": 24, "to": 30}]})
     assert [s.camera.height for s in frame_scenes(doc)] == [24, 26, 28, 30]
+
+
+# -- issue 13 point 2: a document at the edge of the number range is refused, never a crash
+def test_a_track_pointer_is_bounded_in_depth() -> None:
+    from isomarch.server.jobs.model import MAX_POINTER_DEPTH
+
+    with pytest.raises(ValidationError) as info:
+        _job(animate={"count": 2, "tracks": [{"path": "/a" * 5000, "from": 0, "to": 1}]})
+    (err,) = info.value.errors()
+    assert err["loc"] == ("animate", "tracks", 0, "path")
+    assert err["type"] == "pointer_too_deep" and err["ctx"]["max_length"] == MAX_POINTER_DEPTH
+    deep = _job(animate={"count": 2, "tracks": [
+        {"path": "/a" * MAX_POINTER_DEPTH, "from": 0, "to": 1}]})
+    assert len(deep.patches()) == 2  # builds and merges; the scene model refuses the member
+
+
+@pytest.mark.parametrize(
+    "end",
+    [float("nan"), float("inf"), -float("inf"), [0.0, float("nan"), 1.0], 10**400],
+    ids=["nan", "inf", "-inf", "nan-in-an-array", "int-of-401-digits"],
+)
+def test_track_ends_must_be_finite_numbers(end) -> None:
+    start = [0.0, 0.0, 1.0] if isinstance(end, list) else 1.0
+    with pytest.raises(ValidationError) as info:
+        _job(animate={"count": 3, "tracks": [{"path": "/camera/position", "from": start,
+                                              "to": end}]})
+    (err,) = info.value.errors()
+    assert err["loc"] == ("animate", "tracks", 0, "to") and err["type"] == "finite_number"
+
+
+def test_a_track_across_the_whole_float_range_stays_finite_and_in_order() -> None:
+    track = {"path": "/render/z_background", "from": -1.7e308, "to": 1.7e308}
+    doc = _job(animate={"count": 5, "tracks": [track]})
+    got = [d["render"]["z_background"] for d in doc.frame_documents()]
+    assert got[0] == -1.7e308 and got[-1] == 1.7e308 and got[2] == 0.0
+    assert got == sorted(got)
+    assert [s.render.z_background for s in frame_scenes(doc)] == got
+    # an integer member: huge but finite integers, which the scene model refuses with its bound
+    doc = _job(animate={"count": 3, "tracks": [{**track, "path": "/camera/width"}]})
+    widths = [d["camera"]["width"] for d in doc.frame_documents()]
+    assert all(type(w) is int for w in widths) and widths[1] == 0
+    with pytest.raises(FrameInvalid) as info:
+        frame_scenes(doc)
+    assert info.value.frame == 0 and "camera.width" in str(info.value)
