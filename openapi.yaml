@@ -1592,7 +1592,8 @@ components:
           - type: string
           - type: 'null'
           title: Error
-          description: the last failure's message
+          description: 'why the last try failed, in words (never an exception''s type, message or a server
+            path: the server log has those, under the task it names)'
         started_at:
           anyOf:
           - type: number

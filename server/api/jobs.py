@@ -15,6 +15,7 @@ threads the other routes use.
 
 from __future__ import annotations
 
+import builtins
 import hashlib
 import json
 import math
@@ -311,13 +312,51 @@ def _summary_fields(v: JobView, now: float) -> dict[str, Any]:
     )
 
 
+# -- what a failed frame says to the client
+#: how a worker reports an exception: its class name, ': ', its message (embedded and farm)
+_EXCEPTION_REPORT = re.compile(r"^([A-Z][A-Za-z0-9_]*): (.*)$", re.DOTALL)
+#: a file system path inside a message (POSIX, home-relative or Windows)
+_PATH = re.compile(r"""(?<![\w.])(?:~?/|[A-Za-z]:\\|\\\\)[^\s'"(),;]*""")
+
+
+def _scrub_paths(text: str) -> str:
+    return _PATH.sub("<path>", text)[:500]
+
+
+def _exception_reason(kind: str, message: str) -> str:
+    """A reason for a frame's failure, in words, from the reported exception's class name;
+    the message itself is shown only for the renderer's own refusal (it names a field)."""
+    cls = getattr(builtins, kind, None)
+    if isinstance(cls, type) and issubclass(cls, OSError):
+        return "the frame's file could not be written (or read) on the server"
+    if kind == "MemoryError":  # the host's, or pyopencl's for the device
+        return "the renderer ran out of memory"
+    if kind == "UnrenderableScene":
+        return f"the renderer refused the frame's scene: {_scrub_paths(message)}"
+    if kind == "ValidationError":
+        return "the worker could not read the frame's scene"
+    return "the render failed"
+
+
+def public_frame_error(detail: Any, task: str) -> str | None:
+    """What a frame's error says to the client: a reason, never the exception's class name,
+    message or a server path. ``detail`` is what the worker reported (the job store keeps it,
+    the server log has it with the traceback, under ``task``: 'job/frame/attempt')."""
+    if not isinstance(detail, str):
+        return None
+    m = _EXCEPTION_REPORT.match(detail)
+    if m is None:  # the service's own words (a lost worker, a lease that ran out)
+        return _scrub_paths(detail)
+    return f"{_exception_reason(m.group(1), m.group(2))} (server log: task {task})"
+
+
 def _frame(job_id: str, f: FrameView) -> JobFrame:
     return JobFrame(
         frame=f.frame,
         state=f.state,
         attempts=f.attempts,
         failures=f.failures,
-        error=f.error,
+        error=public_frame_error(f.error, f"{job_id}/{f.frame}/{f.attempts}"),
         started_at=f.started_at,
         finished_at=f.finished_at,
         render_s=f.render_s,
@@ -676,7 +715,11 @@ async def _frame_parts(
         "state": state,
         "frames_sent": sorted(sent),
         "not_sent": [
-            {"frame": f.frame, "state": f.state.value, "error": f.error}
+            {
+                "frame": f.frame,
+                "state": f.state.value,
+                "error": public_frame_error(f.error, f"{job_id}/{f.frame}/{f.attempts}"),
+            }
             for f in (view.frames if view is not None else [])
             if f.frame not in sent
         ],
@@ -725,6 +768,9 @@ async def stream_job_frames(
 
 def _sse(ev: Event) -> dict[str, str]:
     data = {**ev.data, "job_id": ev.job_id, "at": ev.at}
+    if "error" in data:
+        task = f"{ev.job_id}/{data.get('frame')}/{data.get('attempt')}"
+        data["error"] = public_frame_error(data["error"], task)
     return {"id": str(ev.id), "event": ev.type, "data": json.dumps(data, default=str)}
 
 

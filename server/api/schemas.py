@@ -187,7 +187,10 @@ class JobFrame(_Body):
     state: FrameState
     attempts: int = Field(description="times the frame was started (a restart counts)")
     failures: int = Field(description="failed tries since the last retry")
-    error: str | None = Field(description="the last failure's message")
+    error: str | None = Field(
+        description="why the last try failed, in words (never an exception's type, message or "
+        "a server path: the server log has those, under the task it names)"
+    )
     started_at: float | None = Field(description="start of the last attempt (Unix seconds)")
     finished_at: float | None = Field(description="end of the last attempt (Unix seconds)")
     render_s: float | None = Field(description="the renderer's time for the frame")

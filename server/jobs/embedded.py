@@ -153,7 +153,11 @@ class LocalBackend:
                         report("canceled")
                     # else: stopped by the shutdown; the frame stays running in the store
                 except Exception as exc:
-                    log.warning("frame %s failed: %s: %s", task.key, type(exc).__name__, exc)
+                    # the whole story (type, message, traceback) stays here, in the server's
+                    # log under the task's key; clients see a reason (api/jobs.py)
+                    log.warning(
+                        "frame %s failed: %s: %s", task.key, type(exc).__name__, exc, exc_info=True
+                    )
                     report("failed", error=f"{type(exc).__name__}: {exc}")
                 else:
                     report("done", stats=stats)

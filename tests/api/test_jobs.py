@@ -13,6 +13,7 @@ import email
 import email.policy
 import hashlib
 import json
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -51,13 +52,15 @@ def job_doc(n: int = 3, **extra: Any) -> dict[str, Any]:
 
 
 class Rigged:
-    """The real renderer, with two knobs: ``fail_once`` (camera x positions whose next render
-    raises) and ``gate`` (cleared: renders wait there, polling their cancel hook)."""
+    """The real renderer, with three knobs: ``fail_once`` (camera x positions whose next render
+    raises), ``raise_once`` (camera x position: the exception its next render raises) and
+    ``gate`` (cleared: renders wait there, polling their cancel hook)."""
 
     def __init__(self, real: Renderer) -> None:
         self.real = real
         self.device = real.device
         self.fail_once: set[float] = set()
+        self.raise_once: dict[float, Exception] = {}
         self.gate = threading.Event()
         self.gate.set()
         self.waiting = 0
@@ -70,6 +73,8 @@ class Rigged:
         if x in self.fail_once:
             self.fail_once.discard(x)
             raise RuntimeError(f"forced failure at camera x = {x}")
+        if x in self.raise_once:
+            raise self.raise_once.pop(x)
         self.waiting += 1
         try:
             while not self.gate.wait(0.01):
@@ -101,6 +106,7 @@ def _settle(rigged: Rigged, client: TestClient) -> Iterator[None]:
     yield
     rigged.gate.set()
     rigged.fail_once.clear()
+    rigged.raise_once.clear()
     t0 = time.monotonic()
     while any(
         client.get("/v1/jobs", params={"state": s, "limit": 1}).json()["jobs"]
@@ -357,7 +363,8 @@ def test_a_failed_frame_is_retried(client: TestClient, rigged: Rigged) -> None:
     job = wait_for(client, submit(client, job_doc(3))["id"], terminal)
     assert job["state"] == "failed", job
     f1 = job["frames"][1]
-    assert f1["state"] == "failed" and "forced failure" in f1["error"] and f1["attempts"] == 1
+    assert f1["state"] == "failed" and f1["attempts"] == 1
+    assert f1["error"] == f"the render failed (server log: task {job['id']}/1/1)"
     assert [f["state"] for f in job["frames"]] == ["done", "failed", "done"]
     r = client.get(f"/v1/jobs/{job['id']}/frames/1")
     assert r.status_code == 409 and "failed" in r.json()["message"]
@@ -370,6 +377,36 @@ def test_a_failed_frame_is_retried(client: TestClient, rigged: Rigged) -> None:
     assert [f["attempts"] for f in job["frames"]] == [1, 2, 1]
     r = client.post(f"/v1/jobs/{job['id']}/retry")
     assert r.status_code == 409 and r.json()["code"] == "conflict"
+
+
+def test_a_failed_frame_says_why_without_the_exception_or_server_paths(
+    client: TestClient, rigged: Rigged, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Issue 13 point 6: the job's JSON (and its event stream) carries a reason and the task to
+    look up in the server log; the exception's type, message and paths stay in that log."""
+    secret = "/srv/isomarch/private/kernels/im_trace.cl"
+    rigged.raise_once[0.1] = PermissionError(13, "Permission denied", secret)
+    rigged.raise_once[0.2] = RuntimeError(f"clBuildProgram failed: see {secret}:42")
+    with caplog.at_level(logging.WARNING, logger="isomarch.jobs"):
+        job = wait_for(client, submit(client, job_doc(3))["id"], terminal)
+    assert [f["state"] for f in job["frames"]] == ["done", "failed", "failed"], job
+    jid = job["id"]
+    assert job["frames"][1]["error"] == (
+        f"the frame's file could not be written (or read) on the server (server log: task "
+        f"{jid}/1/1)"
+    )
+    assert job["frames"][2]["error"] == f"the render failed (server log: task {jid}/2/1)"
+    events = client.get(f"/v1/jobs/{jid}/events").text
+    shown = [client.get(f"/v1/jobs/{jid}").text, events, client.get("/v1/jobs").text]
+    for text in shown:
+        for leak in (secret, "/srv/", "im_trace", "PermissionError", "RuntimeError", "Errno",
+                     "clBuildProgram"):
+            assert leak not in text, (leak, text)
+    failed = [json.loads(e["data"]) for e in parse_sse(events) if e["event"] == "frame.failed"]
+    assert [e["error"] for e in failed] == [job["frames"][1]["error"], job["frames"][2]["error"]]
+    # the whole detail is in the server log, under the task the reason names
+    assert f"{jid}/1/1" in caplog.text and "PermissionError" in caplog.text
+    assert secret in caplog.text and "clBuildProgram" in caplog.text
 
 
 def test_delete_removes_the_job_and_its_files(client: TestClient) -> None:
@@ -453,7 +490,8 @@ def test_the_stream_says_which_frames_did_not_come(client: TestClient, rigged: R
     end = json.loads(summary.get_payload(decode=True))
     assert end["state"] == "failed" and end["frames_sent"] == [1]
     assert end["not_sent"][0]["frame"] == 0 and end["not_sent"][0]["state"] == "failed"
-    assert "forced failure" in end["not_sent"][0]["error"]
+    assert end["not_sent"][0]["error"].startswith("the render failed (server log: task")
+    assert "forced failure" not in end["not_sent"][0]["error"]
 
 
 def test_the_frames_stream_needs_the_accept_header(client: TestClient) -> None:
