@@ -43,6 +43,7 @@ from .program import (
     KernelSpec,
     ProgramCache,
 )
+from .lattice import world_lattice
 from .scene import Camera, Channel, Falloff, Scene
 
 FLT_MAX = float(np.finfo(np.float32).max)
@@ -267,11 +268,12 @@ class Renderer:
 
     def _grid_inputs(
         self, scene: Scene, spec: KernelSpec, prep: P.FieldPrep
-    ) -> tuple[P.Lattice, P.Bins, list]:
-        """The lattice, the vertex bins on it, and the field's kernel arguments (uploaded)."""
-        lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
+    ) -> tuple[P.FieldPrep, P.Lattice, P.Bins, list]:
+        """The world-aligned lattice (lattice.py), prep moved to its origin, the vertex bins on
+        it, and the field's kernel arguments (uploaded)."""
+        prep, lat = world_lattice(prep, scene.render.grid.resolution, BRICK)
         bins = P.build_bins(prep, lat)
-        return lat, bins, self._field_args(scene, spec, prep, bins)
+        return prep, lat, bins, self._field_args(scene, spec, prep, bins)
 
     # ---------------------------------------------------------------- stages 2-3: the grid
     def _front(
@@ -487,7 +489,7 @@ class Renderer:
             prep = self.field_prep(scene, spec, built)
             if prep.empty:
                 return prep, None
-            lat, bins, fargs = self._grid_inputs(scene, spec, prep)
+            prep, lat, bins, fargs = self._grid_inputs(scene, spec, prep)
             grid = self._front(scene, spec, built, fargs, prep, lat, bins, cancel)
             self.queue.finish()
             return prep, grid
@@ -507,7 +509,7 @@ class Renderer:
                 grid_shape=[0, 0, 0], cells_dense=0, corners_dense=0, memory_bytes_estimate=0
             )
             return out
-        lat = P.make_lattice(prep.box_hi, scene.render.grid.resolution, BRICK)
+        prep, lat = world_lattice(prep, scene.render.grid.resolution, BRICK)
         cells = lat.cells
         nbricks = int(np.prod(lat.bricks))
         entries_guess = int(prep.pos.shape[0]) * 27
@@ -556,7 +558,7 @@ class Renderer:
             stats["total_s"] = time.perf_counter() - t_start
             return Frame(cam, _blank_channels(scene), stats)
 
-        lat, bins, fargs = self._grid_inputs(scene, spec, prep)
+        prep, lat, bins, fargs = self._grid_inputs(scene, spec, prep)
         self.queue.finish()
         stats["field_s"] = time.perf_counter() - t
         stats["bin_entries"] = bins.entries
