@@ -77,6 +77,11 @@
  * doubles seven times (im_refine_true), so it reaches 127/32 ~ 4 cells on each side. */
 #define IM_SEARCH_STEP (1.0f / 32.0f)
 
+/* An alive cell whose interpolant comes within this fraction of its corner range of T along the
+ * ray, without crossing, has F probed at the closest approach (a grazing ray at a silhouette,
+ * where F crosses T over a chord shorter than the interpolation error can show). */
+#define IM_GRAZE 0.05f
+
 /* The grid's regula falsi on the true field stops once its bracket is this many cells long. */
 #define IM_REFINE_TOL 1e-3f
 

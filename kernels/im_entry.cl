@@ -186,6 +186,28 @@ inline float im_grid_hit(const im_field_t *fld, im_ray_t r, float th, int before
                           IM_REFINE_TOL * cell, cost);
 }
 
+/* max - min of a cell's 8 corner values */
+inline float im_range8(const float c[8])
+{
+    float lo = c[0], hi = c[0];
+    for (int q = 1; q < 8; ++q) { lo = fmin(lo, c[q]); hi = fmax(hi, c[q]); }
+    return hi - lo;
+}
+
+/* A grazing ray's closest approach at tp: a crossing when the true F there is on the other side
+ * of T and the search around tp brackets F's root, else -1 (`before` follows the interpolant,
+ * which may be on the wrong side after a spurious crossing: then F brackets nothing). One field
+ * evaluation when F stays on the ray's side. */
+inline float im_grid_graze(const im_field_t *fld, im_ray_t r, float tp, int before, float cell,
+                           float t_min, int refine_iters, int *cost)
+{
+    ++*cost;
+    if ((im_g(fld, r, tp) > 0.0f) == before)
+        return -1.0f;
+    return im_refine_true(fld, r, tp, before, IM_SEARCH_STEP * cell, t_min,
+                          max(refine_iters, 1), IM_REFINE_TOL * cell, cost);
+}
+
 /* The grid method, one work-item per pixel of rows [row0, row0 + global_size(1)).
  *
  * The ray carries one sign sequence of F - T through the whole lattice: `in` (-1 until known,
@@ -251,9 +273,17 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                             /* at most three roots and a crossing on the entry face */
                             float x0 = 0.0f;
                             for (int root = 0; root < 4; ++root) {
-                                float after;
-                                float x = im_cubic_first_root(k, in, x0, bisect_iters, &after);
-                                if (x < 0.0f) break;
+                                float after, near, gap;
+                                float x = im_cubic_first_root(k, in, x0, bisect_iters, &after,
+                                                              &near, &gap);
+                                if (x < 0.0f) {
+                                    /* the ray grazes the interpolant's surface: F, which
+                                     * differs from it by the interpolation error, may cross */
+                                    if (near >= 0.0f && gap < IM_GRAZE * im_range8(c))
+                                        hit = im_grid_graze(&fld, r, mix(cd.t, tc_out, near), in,
+                                                            cell, t0, refine_iters, &cost);
+                                    break;
+                                }
                                 hit = im_grid_hit(&fld, r, mix(cd.t, tc_out, x), in, cell, t0,
                                                   refine_iters, &cost);
                                 if (hit >= 0.0f) break;

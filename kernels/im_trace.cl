@@ -122,15 +122,21 @@ inline float im_cubic_at(float4 k, float x) { return k.x + x * (k.y + x * (k.z +
 
 /* The first x in [x0, 1] where the cubic k changes sign from the side `in` (1: > 0) that the
  * ray carries into it, or -1; *after is then a point just past that root, on the other side.
+ * Without a root, *near is where the cubic comes closest to 0, of its interior extrema and the
+ * cell's exit (x = 1; the entry is the exit of the cell before), and *gap its |value| there:
+ * where the ray grazes the interpolant's surface.
  * A side different from `in` at x0 is a crossing at x0 itself (at x0 = 0: on the cell's entry
  * face). Otherwise [x0, 1] is cut at the cubic's extrema into monotonic pieces, each holding at
  * most one root, and the first piece whose ends differ in side is bisected `iters` times, then
  * closed by a secant step: a cell whose end values share a side but whose cubic dips across T
  * between them is still found. */
-inline float im_cubic_first_root(float4 k, int in, float x0, int iters, float *after)
+inline float im_cubic_first_root(float4 k, int in, float x0, int iters, float *after,
+                                 float *near, float *gap)
 {
     float flo = im_cubic_at(k, x0);
     *after = x0;
+    *near = -1.0f;
+    *gap = INFINITY;
     if ((flo > 0.0f) != in) return x0;
     /* extrema: 3 c3 x^2 + 2 c2 x + c1 = 0 (stable quadratic formula), sorted */
     float qa = 3.0f * k.w, qb = 2.0f * k.z, qc = k.y;
@@ -162,6 +168,7 @@ inline float im_cubic_first_root(float4 k, int in, float x0, int iters, float *a
             float x = d != 0.0f ? lo - flo * (hi - lo) / d : 0.5f * (lo + hi);
             return (x >= lo && x <= hi) ? x : 0.5f * (lo + hi);
         }
+        if (fabs(fhi) < *gap) { *near = hi; *gap = fabs(fhi); }
         lo = hi;
         flo = fhi;
     }

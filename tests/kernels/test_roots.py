@@ -31,8 +31,8 @@ __kernel void t_first_root(__global const float4 *poly, __global const int *in,
                            __global float *root, __global float *after)
 {
     int k = get_global_id(0);
-    float a;
-    root[k] = im_cubic_first_root(poly[k], in[k], 0.0f, 30, &a);
+    float a, near, gap;
+    root[k] = im_cubic_first_root(poly[k], in[k], 0.0f, 30, &a, &near, &gap);
     after[k] = a;
 }
 __kernel void t_refine(IM_FIELD_ARGS, const float4 o, const float4 d, __global const float *t,

@@ -38,10 +38,10 @@ def test_readme_scene_pixel_is_the_front_surface(pocl):
     assert abs(frame.channels["Z"][230, 199] - ref.depth[230, 199]) < 1e-4
     c = compare(frame, ref, scene_size(scene))
     assert c.wrong_depth == 0 and c.false_hits == 0, c
-    assert c.depth_max < 1e-4, c  # measured 1.5e-5
-    # Three grazing rays at the silhouette cross F > T over chords of 0.005-0.009, shorter than
-    # a cell (0.0115), with F - T < 9e-5: sub-cell features, the grid's known weakness (no
-    # corner of their cells is inside). Measured 3 misses of 307,200 pixels; at 320 cells none.
+    assert c.depth_max < 1e-4, c  # measured 8.6e-6
+    # One grazing ray at the silhouette crosses F > T over a chord shorter than a cell with F - T
+    # below 1e-4 where no corner of its cells is inside: a sub-cell feature, the grid's known
+    # weakness. Measured 1 miss of 307,200 pixels at 160 cells; at 320 cells none.
     assert c.misses <= 3, c
     fine = Scene.model_validate({**MINIMAL, "render": {"grid": {"resolution": 320}}})
     c = compare(pocl.render(fine), ref, scene_size(scene))
@@ -65,12 +65,13 @@ def test_two_balls_full_hd_frame_has_no_gross_pixel(pocl, two_balls_ref, resolut
 def test_coarse_grid_never_hits_a_wrong_root(pocl, two_balls_ref):
     """At 40 cells the interpolant's root lies cells away from F's on rays that clip a cell:
     the true-field search is sized in cells, so no hit is declared spurious or moved to another
-    layer. The interpolant still misses the rim where F exceeds T by less than its error (the
-    grid's known weakness on sub-cell features): 36 of 921,600 pixels, all silhouette misses."""
+    layer. The interpolant still misses the rim where F exceeds T by less than its error in
+    cells without an inside corner (the grid's known weakness on sub-cell features): 28 of
+    921,600 pixels, all silhouette misses."""
     scene = two_balls(grid={"resolution": 40})
     c = compare(pocl.render(scene), two_balls_ref, scene_size(scene))
     assert c.wrong_depth == 0 and c.false_hits == 0, c
-    assert c.misses <= 3 * 36, c
+    assert c.misses <= 2 * 28, c
     assert c.depth_max < 1e-4, c
 
 
