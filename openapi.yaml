@@ -1420,17 +1420,26 @@ components:
           type: integer
         substeps:
           default: 4
-          description: samples of the trilinear interpolant per cell crossed
+          deprecated: true
+          description: 'no effect: the grid finds the exact first root of the trilinear interpolant in each
+            cell it crosses (accepted so that older documents still validate)'
           maximum: 64
           minimum: 1
           title: Substeps
           type: integer
+        no_miss:
+          default: false
+          description: 'trace the cells whose corners agree but whose conservative bound on F admits a crossing
+            (''maybe'' cells: sub-cell features, grazing rims) on the true field with Lipschitz-safe steps
+            (segment tracing), so no crossing wider than the smallest step is missed'
+          title: No Miss
+          type: boolean
         front:
           default: octree
-          description: 'how bricks are found: ''octree'' descends from the whole box through boxes whose
-            bound on F straddles T (complete); ''vertex'' spreads from the bricks holding vertices while
-            the bound reaches T (the 2005 note''s front; misses surfaces that rise between weak vertices
-            once cells are small)'
+          description: 'how bricks are found: ''octree'' descends from the whole box through boxes whose bound
+            on F straddles T (complete); ''vertex'' spreads from the bricks holding vertices while the bound
+            reaches T (the 2005 note''s front; misses surfaces that rise between weak vertices once cells
+            are small)'
           enum:
           - octree
           - vertex
@@ -2079,6 +2088,7 @@ components:
           enum:
           - grid
           - march
+          - segment
           title: Method
           type: string
         grid:
@@ -2086,11 +2096,16 @@ components:
           default:
             resolution: 160
             substeps: 4
+            no_miss: false
             front: octree
         march:
           $ref: '#/components/schemas/MarchSettings'
           default:
             steps: 640
+        segment:
+          $ref: '#/components/schemas/SegmentSettings'
+          default:
+            resolution: 65536
         bisect_iters:
           default: 10
           description: bisection steps on a bracketed sign change
@@ -2100,8 +2115,8 @@ components:
           type: integer
         refine_iters:
           default: 8
-          description: 'grid method: regula-falsi steps on the true field F around the root found on the
-            interpolant (0: keep the interpolant''s root)'
+          description: 'grid method: regula-falsi steps on the true field F around the root found on the interpolant
+            (0: keep the interpolant''s root)'
           maximum: 32
           minimum: 0
           title: Refine Iters
@@ -2142,10 +2157,13 @@ components:
             method: grid
             grid:
               front: octree
+              no_miss: false
               resolution: 160
               substeps: 4
             march:
               steps: 640
+            segment:
+              resolution: 65536
             bisect_iters: 10
             refine_iters: 8
             tail_cutoff: 1.0e-09
@@ -2156,6 +2174,21 @@ components:
       - field
       - camera
       title: Scene
+      type: object
+    SegmentSettings:
+      additionalProperties: false
+      description: 'Segment tracing (Galin et al. 2020): Lipschitz-safe steps on F along the ray.'
+      properties:
+        resolution:
+          default: 65536
+          description: the smallest step is the longest extent of the surface's bounding box divided by this;
+            where the bound asks for less (a ray grazing the surface) the ray samples at that step, so only
+            a pocket thinner than it can be missed
+          maximum: 16777216
+          minimum: 64
+          title: Resolution
+          type: integer
+      title: SegmentSettings
       type: object
     Track:
       additionalProperties: false

@@ -29,15 +29,30 @@
 #error "IM_NOISE must be 0 or 1"
 #endif
 
-/* Method: 0 = the grid (DDA over cached corner densities), 1 = plain ray marching of F. */
+/* Method: 0 = the grid (DDA over cached corner densities), 1 = plain ray marching of F,
+ * 2 = segment tracing of F (Lipschitz-safe steps). */
 #define IM_METHOD_GRID 0
 #define IM_METHOD_MARCH 1
+#define IM_METHOD_SEGMENT 2
 #ifndef IM_METHOD
 #define IM_METHOD IM_METHOD_GRID
 #endif
-#if IM_METHOD != IM_METHOD_GRID && IM_METHOD != IM_METHOD_MARCH
-#error "IM_METHOD must be IM_METHOD_GRID (0) or IM_METHOD_MARCH (1)"
+#if IM_METHOD < IM_METHOD_GRID || IM_METHOD > IM_METHOD_SEGMENT
+#error "IM_METHOD must be IM_METHOD_GRID (0), IM_METHOD_MARCH (1) or IM_METHOD_SEGMENT (2)"
 #endif
+
+/* Grid only, 1: cells whose corners agree but whose bound on F admits a crossing ("maybe"
+ * cells) are traced on the true field by segment tracing; 0: no such code. */
+#ifndef IM_NO_MISS
+#define IM_NO_MISS 0
+#endif
+#if IM_NO_MISS != 0 && IM_NO_MISS != 1
+#error "IM_NO_MISS must be 0 or 1"
+#endif
+#if IM_NO_MISS && IM_METHOD != IM_METHOD_GRID
+#error "IM_NO_MISS is a mode of the grid method"
+#endif
+#define IM_SEGMENT_CODE (IM_METHOD == IM_METHOD_SEGMENT || IM_NO_MISS)
 
 /* Optional output channels; each adds one output buffer argument to the render kernel. */
 #ifndef IM_WANT_N
@@ -81,6 +96,13 @@
  * ray, without crossing, has F probed at the closest approach (a grazing ray at a silhouette,
  * where F crosses T over a chord shorter than the interpolation error can show). */
 #define IM_GRAZE 0.05f
+
+/* Mask sets per stored brick: alive, inside, and in the no-miss mode maybe. */
+#define IM_MASK_SETS (2 + IM_NO_MISS)
+/* No-miss mode: the smallest segment-tracing step in a maybe cell, in cells, and the most steps
+ * one cell may take (a grazing ray samples every IM_NO_MISS_STEP cells at worst). */
+#define IM_NO_MISS_STEP (1.0f / 256.0f)
+#define IM_NO_MISS_MAX_STEPS 1024
 
 /* The grid's regula falsi on the true field stops once its bracket is this many cells long. */
 #define IM_REFINE_TOL 1e-3f

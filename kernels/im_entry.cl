@@ -9,14 +9,17 @@
 #include "im_dda.cl"
 #include "im_trace.cl"
 #include "im_grid.cl"
+#if IM_SEGMENT_CODE
+#include "im_segment.cl"
+#endif
 
 #if IM_NOISE
 #define IM_NOISE_ARGS                                                                          \
     , __global const float4 *noise_off, const float noise_amp, const float noise_gain,        \
-        const int noise_octaves
+        const int noise_octaves, const float2 noise_lip
 #define IM_NOISE_FILL(f)                                                                       \
     (f).noise_off = noise_off; (f).noise_amp = noise_amp; (f).noise_gain = noise_gain;        \
-    (f).noise_octaves = noise_octaves;
+    (f).noise_octaves = noise_octaves; (f).noise_lip = noise_lip;
 #else
 #define IM_NOISE_ARGS
 #define IM_NOISE_FILL(f)
@@ -141,16 +144,17 @@ __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const 
 }
 
 /* Per kept brick k: alive[k] = 1 when its corners are not all of one sign, else the side of T
- * they are all on (0: outside, 2: inside). masks holds 2 * IM_MASK_WORDS words per brick, one
- * bit per cell: first "alive" (the cell's 8 corners differ in sign), then "inside" (its first
- * corner is > 0: for a cell that is not alive, the side of T of all of it). */
+ * they are all on (0: outside, 2: inside). masks holds IM_MASK_SETS * IM_MASK_WORDS words per
+ * brick, one bit per cell: first "alive" (the cell's 8 corners differ in sign), then "inside"
+ * (its first corner is > 0: for a cell that is not alive, the side of T of all of it), then, in
+ * the no-miss mode, "maybe" (set by im_maybe_cells). */
 __kernel void im_alive_bricks(__global const float *corners, const int n, __global uchar *alive,
                               __global uint *masks)
 {
     int k = get_global_id(0);
     if (k >= n) return;
     __global const float *c = corners + (size_t)k * IM_BRICK_CORNERS;
-    __global uint *m = masks + (size_t)k * 2 * IM_MASK_WORDS;
+    __global uint *m = masks + (size_t)k * IM_MASK_SETS * IM_MASK_WORDS;
     const int E = IM_BRICK + 1;
     uint any = 0, all_in = ~0u;
     for (int w = 0; w < IM_MASK_WORDS; ++w) {
@@ -170,6 +174,9 @@ __kernel void im_alive_bricks(__global const float *corners, const int n, __glob
         }
         m[w] = bits;
         m[IM_MASK_WORDS + w] = signs;
+#if IM_NO_MISS
+        m[2 * IM_MASK_WORDS + w] = 0u; /* im_maybe_cells sets these */
+#endif
         any |= bits;
     }
     alive[k] = any != 0 ? 1 : (all_in ? 2 : 0);
@@ -185,6 +192,50 @@ inline float im_grid_hit(const im_field_t *fld, im_ray_t r, float th, int before
     return im_refine_true(fld, r, th, before, IM_SEARCH_STEP * cell, t_min, refine_iters,
                           IM_REFINE_TOL * cell, cost);
 }
+
+#if IM_NO_MISS
+/* The no-miss mode's test, one work-item per cell of the kept bricks: a cell that is not alive
+ * but whose conservative bound on F admits a crossing (im_classify == 2) gets its "maybe" bit. */
+__kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const int n,
+                             const float cell, const int bin_bricks, const float nlo,
+                             const float nhi, __global uint *masks)
+{
+    int gid = get_global_id(0);
+    const int cells = IM_BRICK * IM_BRICK * IM_BRICK;
+    if (gid >= n * cells) return;
+    IM_FIELD_FILL(fld);
+    int k = gid / cells, li = gid % cells;
+    __global uint *m = masks + (size_t)k * IM_MASK_SETS * IM_MASK_WORDS;
+    if ((m[li >> 5] >> (li & 31)) & 1u) return; /* alive: the interpolant has its crossing */
+    int4 b = bricks[k];
+    int3 lc = (int3)(li % IM_BRICK, (li / IM_BRICK) % IM_BRICK, li / (IM_BRICK * IM_BRICK));
+    float3 lo = convert_float3(b.xyz * IM_BRICK + lc) * cell;
+    int3 bc = b.xyz / bin_bricks;
+    int bin = (bc.z * bin_dims.y + bc.y) * bin_dims.x + bc.x;
+    if (im_classify(im_box_bounds(&fld, bin, lo, lo + cell), nlo, nhi, threshold) == 2)
+        atomic_or(&m[2 * IM_MASK_WORDS + (li >> 5)], 1u << (li & 31));
+}
+#endif
+
+#if IM_NO_MISS
+/* The no-miss mode in a cell its bound cannot rule out: the first crossing of F on [ta, tb] by
+ * segment tracing, or -1 with *in F's side at tb. A side of F at ta other than the one the ray
+ * carries (*in, -1: not known yet) is a crossing on the entry face, refined around it. */
+inline float im_grid_trace(const im_field_t *fld, im_ray_t r, float ta, float tb, int *in,
+                           float cell, float t_min, int refine_iters, int *cost)
+{
+    float ga = im_g(fld, r, ta);
+    ++*cost;
+    int side = ga > 0.0f;
+    if (*in >= 0 && side != *in) {
+        float t = im_grid_hit(fld, r, ta, *in, cell, t_min, max(refine_iters, 1), cost);
+        if (t >= 0.0f) return t;
+    }
+    *in = side;
+    return im_segment_trace(fld, r, ta, tb, side, ga, tb - ta, IM_NO_MISS_STEP * cell,
+                            IM_NO_MISS_MAX_STEPS, refine_iters + 8, IM_REFINE_TOL * cell, cost);
+}
+#endif
 
 /* max - min of a cell's 8 corner values */
 inline float im_range8(const float c[8])
@@ -247,7 +298,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                 in = side;
             } else if (tb_out > bd.t) {
                 __global const float *bc = corners + (size_t)slot * IM_BRICK_CORNERS;
-                __global const uint *bm = masks + (size_t)slot * 2 * IM_MASK_WORDS;
+                __global const uint *bm = masks + (size_t)slot * IM_MASK_SETS * IM_MASK_WORDS;
                 int3 clo = bd.cell * IM_BRICK, chi = clo + (IM_BRICK - 1);
                 im_dda_t cd;
                 im_dda_init(&cd, r, bd.t, cell, clo, chi);
@@ -258,6 +309,25 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                         int3 l = cd.cell - clo;
                         int li = (l.z * IM_BRICK + l.y) * IM_BRICK + l.x;
                         uint bit = 1u << (li & 31);
+#if IM_NO_MISS
+                        int maybe = ((bm[li >> 5] | bm[2 * IM_MASK_WORDS + (li >> 5)]) & bit) != 0;
+                        if (!maybe) {
+                            /* F is on one side of T all over the cell (its bound says so) */
+                            int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
+                            if (in >= 0 && side != in) {
+                                hit = im_grid_hit(&fld, r, cd.t, in, cell, t0, refine_iters,
+                                                  &cost);
+                                if (hit >= 0.0f) break;
+                            }
+                            in = side;
+                        } else {
+                            /* alive or maybe: F itself, with Lipschitz-safe steps; the ray's
+                             * side is F's own, proven at every cell it passed */
+                            hit = im_grid_trace(&fld, r, cd.t, tc_out, &in, cell, t0,
+                                                refine_iters, &cost);
+                            if (hit >= 0.0f) break;
+                        }
+#else
                         if (bm[li >> 5] & bit) {
                             const int E = IM_BRICK + 1;
                             int base = (l.z * E + l.y) * E + l.x;
@@ -302,6 +372,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                             }
                             in = side;
                         }
+#endif
                     }
                     if (last) break;
                     im_dda_step(&cd, clo, chi);
@@ -313,7 +384,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
     IM_WRITE_PIXEL(fld, r, hit, cost);
 }
 
-#else /* IM_METHOD_MARCH */
+#elif IM_METHOD == IM_METHOD_MARCH
 
 /* Plain ray marching of F with a fixed step over the grid box, then bisection: the baseline. */
 __kernel void im_render_march(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float4 box_hi,
@@ -342,6 +413,30 @@ __kernel void im_render_march(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float4 box_hi
             ta = tb;
             ga = gb;
         }
+    }
+    IM_WRITE_PIXEL(fld, r, hit, cost);
+}
+
+#elif IM_METHOD == IM_METHOD_SEGMENT
+
+/* Segment tracing of F over the box: no crossing wider than h_min is missed. */
+__kernel void im_render_segment(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float4 box_hi,
+                                const float h_min, const int max_steps, const int iters,
+                                const float z_background, IM_OUT_ARGS)
+{
+    int i = get_global_id(0), j = row0 + get_global_id(1);
+    if (i >= width || j >= height) return;
+    size_t pix = (size_t)j * width + i;
+    IM_FIELD_FILL(fld);
+    im_ray_t r = im_camera_ray(i, j, width, height, cam_o, cam_f, cam_r, cam_u, tan_xy);
+    float t0 = t_near, t1 = t_far, hit = -1.0f;
+    int cost = 0;
+    if (im_clip_box(r, (float3)(0.0f), box_hi.xyz, &t0, &t1)) {
+        float ga = im_g(&fld, r, t0);
+        ++cost;
+        float longest = fmax(box_hi.x, fmax(box_hi.y, box_hi.z));
+        hit = im_segment_trace(&fld, r, t0, t1, ga > 0.0f, ga, 0.0625f * longest, h_min,
+                               max_steps, iters, 1e-3f * h_min, &cost);
     }
     IM_WRITE_PIXEL(fld, r, hit, cost);
 }

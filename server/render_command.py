@@ -50,11 +50,17 @@ def render_command(
             "mesh.vertices (radius and strength stay per document)",
         ),
     ] = None,
-    method: Annotated[str | None, typer.Option(help="grid or march")] = None,
+    method: Annotated[str | None, typer.Option(help="grid, march or segment")] = None,
     resolution: Annotated[
         int | None, typer.Option(help="grid cells along the longest axis")
     ] = None,
-    substeps: Annotated[int | None, typer.Option(help="grid: interpolant samples per cell")] = None,
+    no_miss: Annotated[
+        bool | None,
+        typer.Option(
+            "--no-miss/--may-miss",
+            help="grid: trace the cells the interpolant cannot rule out on the true field",
+        ),
+    ] = None,
     steps: Annotated[int | None, typer.Option(help="march: steps across the longest axis")] = None,
     width: Annotated[int | None, typer.Option(help="image width in pixels")] = None,
     height: Annotated[int | None, typer.Option(help="image height in pixels")] = None,
@@ -91,7 +97,7 @@ def render_command(
     for path, value in (
         (("render", "method"), method),
         (("render", "grid", "resolution"), resolution),
-        (("render", "grid", "substeps"), substeps),
+        (("render", "grid", "no_miss"), no_miss),
         (("render", "march", "steps"), steps),
         (("camera", "width"), width),
         (("camera", "height"), height),

@@ -34,6 +34,8 @@ import pyopencl as cl
 import pyopencl.cltypes as clt
 
 from . import prep as P
+from .lattice import world_lattice
+from .noise import PERLIN_SLOPE_BOUND
 from .program import (
     BRICK,
     MASK_WORDS,
@@ -43,7 +45,6 @@ from .program import (
     KernelSpec,
     ProgramCache,
 )
-from .lattice import world_lattice
 from .scene import Camera, Channel, Falloff, Scene
 
 FLT_MAX = float(np.finfo(np.float32).max)
@@ -185,11 +186,16 @@ class Renderer:
                 # lattice coordinates of the local origin, reduced by perlin's period in float64
                 offs[o, :3] = np.mod(scale * prep.origin + np.asarray(nz.offset), 256.0)
                 offs[o, 3] = scale
+            # the slope bound of the reference: PERLIN_SLOPE_BOUND per axis, |d|_1 <= sqrt(3)
+            slope = nz.amplitude * PERLIN_SLOPE_BOUND * math.sqrt(3.0) * sum(
+                nz.gain**o * nz.frequency * nz.lacunarity**o for o in range(nz.octaves)
+            )
             args += [
                 self._buf(offs),
                 np.float32(nz.amplitude),
                 np.float32(nz.gain),
                 np.int32(nz.octaves),
+                clt.make_float2(max(abs(v) for v in prep.noise_range), slope),
             ]
         return args
 
@@ -340,7 +346,7 @@ class Renderer:
             frontier = child[np.all(child * (span // 2) < nb, axis=1)]
             if frontier.shape[0] == 0:
                 break
-        return self._corners(built, fargs, lat, bins, kept, inside, visited, levels)
+        return self._corners(built, fargs, prep, lat, bins, kept, inside, visited, levels)
 
     def _split_bricks(
         self,
@@ -406,12 +412,13 @@ class Renderer:
                 [ids % nb[0], (ids // nb[0]) % nb[1], ids // (nb[0] * nb[1])], axis=1
             )
         kept_arr = np.concatenate(kept) if kept else np.zeros((0, 3), dtype=np.int64)
-        return self._corners(built, fargs, lat, bins, kept_arr, inside, n_visited, waves)
+        return self._corners(built, fargs, prep, lat, bins, kept_arr, inside, n_visited, waves)
 
     def _corners(
         self,
         built: BuiltProgram,
         fargs: list,
+        prep: P.FieldPrep,
         lat: P.Lattice,
         bins: P.Bins,
         kept: np.ndarray,
@@ -420,8 +427,9 @@ class Renderer:
         waves: int,
     ) -> GridState:
         """Corner values of the kept bricks, and the brick table the render walks: a slot for
-        each brick with an alive cell, else the side of T the whole brick is on (the front's
-        interior boxes and kept bricks whose corners are all > 0 are SLOT_INSIDE)."""
+        each brick with an alive cell (or, in the no-miss mode, a maybe cell), else the side of
+        T the whole brick is on (the front's interior boxes and kept bricks whose corners are
+        all > 0 are SLOT_INSIDE)."""
         nb = lat.bricks
         nbv = np.asarray(nb, dtype=np.int64)
         table = np.full(nb[2] * nb[1] * nb[0], SLOT_OUTSIDE, dtype=np.int32)
@@ -453,16 +461,35 @@ class Renderer:
                 corners_dev,
             )
             alive_dev = self._out(k)
-            masks_dev = self._out(4 * k * 2 * MASK_WORDS)
+            sets = 3 if built.spec.no_miss else 2
+            masks_dev = self._out(4 * k * sets * MASK_WORDS)
             built.kernels["im_alive_bricks"](
                 self.queue, (k,), None, corners_dev, np.int32(k), alive_dev, masks_dev
             )
             alive8 = np.empty(k, dtype=np.uint8)
             cl.enqueue_copy(self.queue, alive8, alive_dev)
             alive = alive8 == 1
+            stored = alive
+            if built.spec.no_miss:
+                built.kernels["im_maybe_cells"](
+                    self.queue,
+                    (k * BRICK**3,),
+                    None,
+                    *fargs,
+                    self._buf(b4),
+                    np.int32(k),
+                    np.float32(lat.cell),
+                    np.int32(bins.bin_bricks),
+                    np.float32(prep.noise_range[0]),
+                    np.float32(prep.noise_range[1]),
+                    masks_dev,
+                )
+                masks = np.empty((k, sets, MASK_WORDS), dtype=np.uint32)
+                cl.enqueue_copy(self.queue, masks, masks_dev)
+                stored = alive | masks[:, 2, :].any(axis=1)
             ids = (kept[:, 2] * nb[1] + kept[:, 1]) * nb[0] + kept[:, 0]
             table[ids[alive8 == 2]] = SLOT_INSIDE
-            table[ids[alive]] = np.nonzero(alive)[0].astype(np.int32)
+            table[ids[stored]] = np.nonzero(stored)[0].astype(np.int32)
         return GridState(
             lattice=lat,
             bins=bins,
@@ -650,6 +677,17 @@ class Renderer:
                 masks,
                 np.int32(rs.bisect_iters),
                 np.int32(rs.refine_iters),
+                np.float32(rs.z_background),
+            ]
+        elif spec.method == "segment":
+            kern = built.kernels["im_render_segment"]
+            h_min = float(np.max(prep.box_hi)) / rs.segment.resolution
+            method_args = [
+                _f4(lat.extent),
+                np.float32(h_min),
+                # a ray that grazes the whole box samples every h_min: resolution steps
+                np.int32(2 * rs.segment.resolution + 4096),
+                np.int32(max(rs.bisect_iters, 1) + rs.refine_iters),
                 np.float32(rs.z_background),
             ]
         else:

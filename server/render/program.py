@@ -25,6 +25,8 @@ FALLOFF_IDS = {
     Falloff.inverse_square: 4,
 }
 
+METHOD_IDS = {"grid": 0, "march": 1, "segment": 2}
+
 #: Cells along each edge of a brick (IM_BRICK), and the words of its alive-cell mask.
 BRICK = 8
 MASK_WORDS = (BRICK**3 + 31) // 32
@@ -50,6 +52,7 @@ class KernelSpec:
     falloff: Falloff
     noise: bool
     method: str
+    no_miss: bool = False
     normals: bool = False
     positions: bool = False
     distance: bool = False
@@ -62,6 +65,7 @@ class KernelSpec:
             falloff=scene.field.falloff,
             noise=scene.field.noise is not None and scene.field.noise.amplitude > 0,
             method=scene.render.method,
+            no_miss=scene.render.method == "grid" and scene.render.grid.no_miss,
             normals=Channel.N in ch,
             positions=Channel.P in ch,
             distance=Channel.T in ch,
@@ -73,7 +77,8 @@ class KernelSpec:
         return [
             f"-DIM_FALLOFF={FALLOFF_IDS[self.falloff]}",
             f"-DIM_NOISE={int(self.noise)}",
-            f"-DIM_METHOD={0 if self.method == 'grid' else 1}",
+            f"-DIM_METHOD={METHOD_IDS[self.method]}",
+            f"-DIM_NO_MISS={int(self.no_miss)}",
             f"-DIM_WANT_N={int(self.normals)}",
             f"-DIM_WANT_P={int(self.positions)}",
             f"-DIM_WANT_T={int(self.distance)}",
@@ -104,6 +109,7 @@ class ProgramCache:
     KERNELS = {
         "grid": ("im_classify_bricks", "im_eval_corners", "im_alive_bricks", "im_render_grid"),
         "march": ("im_classify_bricks", "im_render_march"),
+        "segment": ("im_classify_bricks", "im_render_segment"),
     }
 
     def __init__(self, ctx: cl.Context, cache_dir: str | None = None) -> None:
@@ -132,7 +138,8 @@ class ProgramCache:
             "-cl-kernel-arg-info",
         ]
         prg = cl.Program(self.ctx, self._source).build(options=options, cache_dir=self.cache_dir)
-        kernels = {name: cl.Kernel(prg, name) for name in self.KERNELS[spec.method]}
+        names = self.KERNELS[spec.method] + (("im_maybe_cells",) if spec.no_miss else ())
+        kernels = {name: cl.Kernel(prg, name) for name in names}
         return BuiltProgram(spec, prg, kernels, time.perf_counter() - t)
 
     def __len__(self) -> int:

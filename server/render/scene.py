@@ -217,7 +217,17 @@ class GridSettings(_Model):
         default=160, description="cells along the longest axis of the surface's bounding box"
     )
     substeps: Annotated[int, Field(ge=1, le=64)] = Field(
-        default=4, description="samples of the trilinear interpolant per cell crossed"
+        default=4,
+        deprecated=True,
+        description="no effect: the grid finds the exact first root of the trilinear "
+        "interpolant in each cell it crosses (accepted so that older documents still validate)",
+    )
+    no_miss: bool = Field(
+        default=False,
+        description="trace the cells whose corners agree but whose conservative bound on F "
+        "admits a crossing ('maybe' cells: sub-cell features, grazing rims) on the true field "
+        "with Lipschitz-safe steps (segment tracing), so no crossing wider than the smallest "
+        "step is missed",
     )
     front: Literal["octree", "vertex"] = Field(
         default="octree",
@@ -238,12 +248,24 @@ class MarchSettings(_Model):
     )
 
 
+class SegmentSettings(_Model):
+    """Segment tracing (Galin et al. 2020): Lipschitz-safe steps on F along the ray."""
+
+    resolution: Annotated[int, Field(ge=64, le=1 << 24)] = Field(
+        default=1 << 16,
+        description="the smallest step is the longest extent of the surface's bounding box "
+        "divided by this; where the bound asks for less (a ray grazing the surface) the ray "
+        "samples at that step, so only a pocket thinner than it can be missed",
+    )
+
+
 class RenderSettings(_Model):
     """How to render: method, quality and output channels."""
 
-    method: Literal["grid", "march"] = "grid"
+    method: Literal["grid", "march", "segment"] = "grid"
     grid: GridSettings = GridSettings()
     march: MarchSettings = MarchSettings()
+    segment: SegmentSettings = SegmentSettings()
     bisect_iters: Annotated[int, Field(ge=0, le=60)] = Field(
         default=10, description="bisection steps on a bracketed sign change"
     )

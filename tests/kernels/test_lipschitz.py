@@ -1,0 +1,111 @@
+"""The Lipschitz bound segment tracing rests on (kernels/im_segment.cl `im_lipschitz`): over any
+segment inside one vertex bin, |F(t) - F(s)| <= L |t - s|, checked against dense float64
+samples of the true field (every falloff, noise on and off, negative strengths, far from the
+origin). A bound that is too small lets a step jump over a crossing: the one way segment
+tracing, and the grid's no-miss mode, can miss."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pyopencl as cl
+import pytest
+from isomarch.server.render import prep as P
+from isomarch.server.render.program import BRICK, KernelSpec, kernel_dir
+from isomarch.server.render.reference import field_value
+from isomarch.server.render.scene import Scene
+
+SRC = r"""
+#include "im_entry.cl"
+__kernel void t_lip(IM_FIELD_ARGS, __global const float4 *o, __global const float4 *d,
+                    __global const float2 *seg, __global float *out, __global int *bins)
+{
+    int k = get_global_id(0);
+    IM_FIELD_FILL(fld);
+    im_ray_t r;
+    r.o = o[k].xyz;
+    r.d = d[k].xyz;
+    int bin;
+    float t_exit = im_bin_exit(&fld, r, seg[k].x, &bin);
+    float t1 = fmin(seg[k].y, t_exit);
+    bins[k] = t1 > seg[k].x ? bin : -1;
+    out[k] = im_lipschitz(&fld, bin, r, seg[k].x, t1);
+    out[k] = t1 > seg[k].x ? out[k] : -1.0f;
+    if (t1 > seg[k].x) ((__global float2 *)seg)[k].y = t1;
+}
+"""
+
+NOISE = {"amplitude": 0.4, "frequency": 2.0, "octaves": 3, "offset": [0.3, -1.2, 2.0]}
+CASES = {
+    "soft": ("soft", False, 0.0),
+    "linear+noise": ("linear", True, 0.0),
+    "wyvill@1e5": ("wyvill", False, 1e5),
+    "blinn+noise@1e7": ("blinn", True, 1e7),
+    "inverse_square": ("inverse_square", False, 0.0),
+}
+
+
+def _scene(falloff: str, noise: bool, offset: float) -> Scene:
+    rng = np.random.default_rng(4)
+    n = 10
+    doc = {
+        "mesh": {
+            "vertices": (rng.uniform(-1, 1, (n, 3)) + offset).tolist(),
+            "radius": rng.uniform(0.3, 0.8, n).tolist(),
+            "strength": np.concatenate([rng.uniform(0.3, 1.0, n - 3), [-1.0, -0.3, 0.6]]).tolist(),
+        },
+        "field": {"falloff": falloff, "threshold": 0.3, "sharpness": 3.0},
+        "camera": {"position": [0, 0, 5], "look_at": [0, 0, 0], "fov_y_deg": 40, "width": 8,
+                   "height": 8},
+    }
+    if noise:
+        doc["field"]["noise"] = NOISE
+    return Scene.model_validate(doc)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_lipschitz_bound_holds_on_dense_samples(pocl, case):
+    falloff, noise, offset = CASES[case]
+    scene = _scene(falloff, noise, offset)
+    spec = replace(KernelSpec.for_scene(scene), method="segment")  # compiles im_segment.cl
+    prep = P.prepare_field(scene)
+    lat = P.make_lattice(prep.box_hi, 32, BRICK)
+    bins = P.build_bins(prep, lat)
+    fargs = pocl._field_args(scene, spec, prep, bins)
+    prg = cl.Program(pocl.ctx, SRC).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
+    rng = np.random.default_rng(9)
+    n = 400
+    o = np.zeros((n, 4), np.float32)
+    d = np.zeros((n, 4), np.float32)
+    o[:, :3] = rng.uniform(0, 1, (n, 3)) * prep.box_hi
+    dirs = rng.normal(size=(n, 3))
+    dirs[: n // 8, 1:] = 0.0  # some along an axis
+    d[:, :3] = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    seg = np.zeros((n, 2), np.float32)
+    seg[:, 1] = rng.uniform(0.01, 0.4, n) * float(np.max(prep.box_hi))
+    out = np.empty(n, np.float32)
+    binsel = np.empty(n, np.int32)
+    seg_buf = cl.Buffer(pocl.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
+                        hostbuf=seg)
+    ob, bb = pocl._out(out.nbytes), pocl._out(binsel.nbytes)
+    kern = cl.Kernel(prg, "t_lip")
+    kern(pocl.queue, (n,), None, *fargs, pocl._buf(o), pocl._buf(d), seg_buf, ob, bb)
+    cl.enqueue_copy(pocl.queue, out, ob)
+    cl.enqueue_copy(pocl.queue, seg, seg_buf)
+    checked = 0
+    worst = 0.0
+    for k in range(n):
+        if out[k] < 0:
+            continue
+        ts = np.linspace(seg[k, 0], seg[k, 1], 401)
+        pts = o[k, :3].astype(np.float64) + ts[:, None] * d[k, :3].astype(np.float64)
+        f = field_value(pts + prep.origin, scene)
+        slope = np.max(np.abs(np.diff(f)) / np.diff(ts))
+        # float32 rounding of F (2e-5 of its scale) over one sample spacing is not a slope
+        noise_floor = 4e-5 * max(np.abs(f).max(), 0.3) / (ts[1] - ts[0])
+        assert slope <= out[k] * (1 + 1e-3) + noise_floor, (k, slope, out[k])
+        worst = max(worst, slope / out[k]) if out[k] > 0 else worst
+        checked += 1
+    assert checked > n // 2
+    assert worst > 0.02, "the bound should not be absurdly loose either"
