@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: run test test-slow test-all bench bench-jobs report report-smoke mutants lint clean venv
+.PHONY: openapi run test test-slow test-all bench bench-jobs report report-smoke mutants lint clean venv
 
 venv: $(STAMP)
 
@@ -45,6 +45,10 @@ report-smoke: $(STAMP)
 # mutation check of the grid's completeness tests (bench/mutants.py); not part of `make test`
 mutants: $(STAMP)
 	$(PY) bench/mutants.py
+
+# the HTTP contract, exported from the app's models and routes (tests/contract fails on drift)
+openapi: $(STAMP)
+	$(VENV)/bin/isomarch-server openapi -o openapi.yaml
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check server client tests bench

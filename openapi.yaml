@@ -1,6 +1,6 @@
-# The HTTP contract of the isomarch render service: the source of truth.
-# tests/contract/test_openapi.py diffs it, operation by operation and schema by schema,
-# against the schema the app builds from its routes; change this file with the code.
+# The HTTP contract of the isomarch render service, exported from the app's own models and routes
+# by `make openapi` (isomarch-server openapi): do not edit by hand. tests/contract diffs it against
+# what the app serves, so a change to the API that was not exported fails there.
 openapi: 3.1.0
 info:
   title: isomarch
@@ -1421,25 +1421,25 @@ components:
         substeps:
           default: 4
           deprecated: true
-          description: 'no effect: the grid finds the exact first root of the trilinear interpolant in each
-            cell it crosses (accepted so that older documents still validate)'
+          description: 'no effect: the grid finds the exact first root of the trilinear interpolant in
+            each cell it crosses (accepted so that older documents still validate)'
           maximum: 64
           minimum: 1
           title: Substeps
           type: integer
         no_miss:
           default: false
-          description: 'trace the cells whose corners agree but whose conservative bound on F admits a crossing
-            (''maybe'' cells: sub-cell features, grazing rims) on the true field with Lipschitz-safe steps
-            (segment tracing), so no crossing wider than the smallest step is missed'
+          description: 'trace the cells whose corners agree but whose conservative bound on F admits a
+            crossing (''maybe'' cells: sub-cell features, grazing rims) on the true field with Lipschitz-safe
+            steps (segment tracing), so no crossing wider than the smallest step is missed'
           title: No Miss
           type: boolean
         front:
           default: octree
-          description: 'how bricks are found: ''octree'' descends from the whole box through boxes whose bound
-            on F straddles T (complete); ''vertex'' spreads from the bricks holding vertices while the bound
-            reaches T (the 2005 note''s front; misses surfaces that rise between weak vertices once cells
-            are small)'
+          description: 'how bricks are found: ''octree'' descends from the whole box through boxes whose
+            bound on F straddles T (complete); ''vertex'' spreads from the bricks holding vertices while
+            the bound reaches T (the 2005 note''s front; misses surfaces that rise between weak vertices
+            once cells are small)'
           enum:
           - octree
           - vertex
@@ -1820,9 +1820,8 @@ components:
         workers:
           type: integer
           title: Workers
-          description: 'frames rendered at once: one per device (embedded), the RQ workers
-            registered on the farm''s queue, counted every few seconds (farm; at least
-            1)'
+          description: 'frames rendered at once: one per device (embedded), the RQ workers registered
+            on the farm''s queue, counted every few seconds (farm; at least 1)'
         frames:
           $ref: '#/components/schemas/FrameCounts'
           description: frames of every stored job, by state
@@ -1833,8 +1832,7 @@ components:
       - workers
       - frames
       title: JobsHealth
-      description: 'The job queue: its mode, how many frames it renders at once, its frames
-        by state.'
+      description: 'The job queue: its mode, how many frames it renders at once, its frames by state.'
     Limits:
       properties:
         max_pixels:
@@ -2115,8 +2113,8 @@ components:
           type: integer
         refine_iters:
           default: 8
-          description: 'grid method: regula-falsi steps on the true field F around the root found on the interpolant
-            (0: keep the interpolant''s root)'
+          description: 'grid method: regula-falsi steps on the true field F around the root found on the
+            interpolant (0: keep the interpolant''s root)'
           maximum: 32
           minimum: 0
           title: Refine Iters
@@ -2181,9 +2179,9 @@ components:
       properties:
         resolution:
           default: 65536
-          description: the smallest step is the longest extent of the surface's bounding box divided by this;
-            where the bound asks for less (a ray grazing the surface) the ray samples at that step, so only
-            a pocket thinner than it can be missed
+          description: the smallest step is the longest extent of the surface's bounding box divided by
+            this; where the bound asks for less (a ray grazing the surface) the ray samples at that step,
+            so only a pocket thinner than it can be missed
           maximum: 16777216
           minimum: 64
           title: Resolution

@@ -91,6 +91,43 @@ def serve(
     sys.exit(0)
 
 
+#: the first lines of openapi.yaml, before the exported document
+OPENAPI_HEADER = """\
+# The HTTP contract of the isomarch render service, exported from the app's own models and routes
+# by `make openapi` (isomarch-server openapi): do not edit by hand. tests/contract diffs it against
+# what the app serves, so a change to the API that was not exported fails there.
+"""
+
+
+def openapi_text() -> str:
+    """openapi.yaml as `make openapi` writes it: the app's OpenAPI document in block YAML."""
+    import json
+    import tempfile
+
+    import yaml
+
+    from .app import create_app
+    from .settings import Settings
+
+    with tempfile.TemporaryDirectory() as data:
+        # building the schema touches no device and opens no job store
+        api = create_app(Settings(warmup=False, data_dir=data), renderers=[object()])  # type: ignore[list-item]
+        doc = json.loads(json.dumps(api.openapi()))
+    return OPENAPI_HEADER + yaml.safe_dump(doc, sort_keys=False, width=100, allow_unicode=True)
+
+
+@app.command("openapi")
+def openapi_command(
+    output: Annotated[Path | None, typer.Option("-o", "--output", help="file to write")] = None,
+) -> None:
+    """Print (or write) the service's OpenAPI document: the source of openapi.yaml."""
+    text = openapi_text()
+    if output is None:
+        typer.echo(text, nl=False)
+    else:
+        output.write_text(text)
+
+
 # `isomarch-server render SCENE.json -o OUT.exr`: one frame locally, no server
 from .render_command import render_command  # noqa: E402
 

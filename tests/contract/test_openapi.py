@@ -53,6 +53,13 @@ SPEC_OPERATIONS = sorted(_operations(_SPEC))
 SPEC_SCHEMAS = sorted(_SPEC.get("components", {}).get("schemas", {}))
 
 
+def test_committed_file_is_the_export() -> None:
+    """One source: openapi.yaml is exactly what `make openapi` writes from the app."""
+    from isomarch.server.cli import openapi_text
+
+    assert SPEC_PATH.read_text() == openapi_text(), "openapi.yaml is stale: run `make openapi`"
+
+
 def test_spec_is_valid_openapi() -> None:
     validate(yaml.safe_load(SPEC_PATH.read_text()))
 
