@@ -1,38 +1,65 @@
 """Error against run time: the work-precision report of every scene in bench/scenes/ (issue 3).
 
-Every case of the suite (``bench/scenes/suite.py``) is rendered with plain marching at several
-``render.march.steps`` and with the grid at several ``render.grid.resolution``, ``substeps``
-and ``refine_iters`` 0 against the default, and each image is compared with the float64
-reference (``render_reference``):
+Every case of the suite (``bench/scenes/suite.py``) is rendered with every *family* of settings
+in :data:`FAMILIES`, each a line of settings from cheap to fine with the same number of points
+(6; a method without a knob is one point): plain marching at 6 ``render.march.steps``, the
+grid at 6 ``render.grid.resolution`` with ``refine_iters`` 8 (the default) and again with 0,
+and, once the scene model has them, segment tracing (``render.method = "segment"``) and the
+grid with ``render.grid.no_miss``. A family whose field is not in the scene model at run time
+is left out (and named in the report), so the report runs before and after they land. Each image
+is compared with the float64 reference (``render_reference``) in FIELD.md section 8's terms:
 
-* coverage disagreement: the fraction of pixels where hit and miss differ, split into misses
+* coverage disagreement: the share of pixels where hit and miss differ, split into misses
   (the reference hits, the render does not) and false hits;
 * depth error: ``|Z - Z_ref|`` over the pixels both hit, relative to the case's size (the
   diagonal of the vertices' support box unless the case names another length): mean, p99, max;
+* gross pixels, a count: coverage disagreements plus pixels both hit whose depth error is over
+  ``GROSS_DEPTH`` (1e-3) of the size (a skipped front surface, a root on another layer);
 * normal error: the angle between the N channel and the reference normal: mean, p99, max.
 
-Run time is the median ``total_s`` of the frame's statistics over ``--repeat`` runs after one
-warm-up run (PoCL JIT-compiles a kernel at its first launch); a setting whose warm-up takes longer
-than ``LONG_S`` is timed once more only. Along each line of settings (one family, from cheap to
-fine) the sweep stops once a run, or the next one's predicted time, is over ``--cap`` seconds.
+A setting *meets the bar* when its coverage disagreement is below 0.1%, its depth p99 below
+1e-4 of the size, and it has no gross pixel (and no non-finite value).
 
-For each case the report names the fastest setting that meets the bar (depth p99 below 1e-4 of
-the case's size and coverage disagreement below 0.1%) and compares it with the cheapest march
-setting that also meets it. Images are small, so the grid's preparation (a cost per frame, not
-per pixel) weighs more than it would at film sizes; the table therefore also gives the ratio
-extrapolated to 1280x720 (``fixed + render_s * pixels``; an estimate, labelled as such).
+Run time is the median ``total_s`` of the frame's statistics over ``--repeat`` runs after one
+untimed warm-up run (PoCL JIT-compiles a kernel at its first launch): the same warm-up and the
+same repetitions for every setting of every method. Along each family the sweep stops once a
+run, or the next one's predicted time, is over ``--cap`` seconds (listed as skipped).
+
+For each case and family the report gives how many of its settings meet the bar, the fastest
+that does (or, where none does, the closest one and its errors) and its time against the
+fastest march setting meeting it; the whole sweep is in each case's table and plot.
+
+Two more sections:
+
+* flicker (issue "The first hit, always"): short animations of the minimal document
+  (``suite.animated_cases``: its balls drifting by a fraction of a cell per frame, its noise
+  offset moving), 8 frames at 160x90, a few settings per family: the share of pixels whose
+  coverage flips between consecutive frames where the reference's does not, and the temporal
+  depth noise, the p99 over the pixels every frame and the reference cover of ``|dZ -
+  dZ_ref|`` between consecutive frames over the size (mean over frame pairs, and the max);
+* film: the headline cases (``suite.film_cases``) measured at 1280x720 with the default grid,
+  march at 160 and 640 steps, and the extra families when present: time, coverage, depth p99
+  and max, gross pixels. On by default in the full report (a few minutes); the smoke run does
+  it at 96x54.
+
+Images of the sweep are small, so the grid's preparation (a cost per frame, not per pixel)
+weighs more than it would at film sizes; the summary therefore also gives the grid-vs-march
+ratio extrapolated to 1280x720 (``fixed + render_s * pixels``; an estimate, labelled as such)
+beside the film section's measured one.
 
 Writes into ``--out``: ``report.json`` (every figure, device, library versions, date, git
 state), ``report.md`` (the tables) and ``<case>.png`` (one work-precision plot per case).
 
     .venv/bin/python bench/report.py --out bench/results/report           # make report
     .venv/bin/python bench/report.py --smoke --out bench/results/tmp/rs    # make report-smoke
-    .venv/bin/python bench/report.py --out /tmp/r --scenes cloud_1k,falloff_soft
+    .venv/bin/python bench/report.py --out /tmp/r --scenes cloud_1k,falloff_soft --no-film
+    .venv/bin/python bench/report.py --out /tmp/f --no-sweep --no-flicker  # the film section
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib.util
 import json
 import os
@@ -52,17 +79,21 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
-#: the bar of issue 3: depth p99 below this fraction of the case's size ...
+#: the bar: depth p99 below this fraction of the case's size ...
 BAR_DEPTH_P99 = 1e-4
-#: ... with coverage disagreement below this fraction of the pixels
+#: ... with coverage disagreement below this fraction of the pixels ...
 BAR_COVERAGE = 1e-3
-#: a warm-up run longer than this (seconds) is followed by one timed run only
-LONG_S = 3.0
+#: ... and at most this many gross pixels (FIELD.md section 8: a frame is right when it has none)
+BAR_GROSS = 0
+#: a pixel both cover is gross when its depth error is over this fraction of the size
+GROSS_DEPTH = 1e-3
 #: the image the speedup is extrapolated to
 FILM = (1280, 720)
 #: the settings the renderer uses when a document says nothing
-DEFAULT_GRID = {"resolution": 160, "substeps": 4, "refine_iters": 8}
+DEFAULT_GRID = {"resolution": 160, "refine_iters": 8}
 DEFAULT_MARCH_STEPS = 640
+#: the smoke run's film size
+SMOKE_FILM = (96, 54)
 
 
 def load_suite() -> ModuleType:
@@ -85,9 +116,10 @@ def load_suite() -> ModuleType:
 
 @dataclass(frozen=True)
 class Setting:
-    """One point of the sweep: a render object, and the line (family) it is drawn on."""
+    """One point of the sweep: a render object, and the family (line) it is drawn on."""
 
     family: str
+    label: str
     render_json: str  # the render object, as canonical JSON (hashable)
 
     @property
@@ -98,60 +130,108 @@ class Setting:
     def method(self) -> str:
         return self.render_doc["method"]
 
-    @property
-    def label(self) -> str:
-        r = self.render_doc
-        if r["method"] == "march":
-            return f"march steps={r['march']['steps']}"
-        g = r["grid"]
-        return f"grid res={g['resolution']} sub={g['substeps']} refine={r['refine_iters']}"
-
     def key(self) -> str:
         return self.render_json
 
 
-def _setting(family: str, render: dict) -> Setting:
-    return Setting(family, json.dumps(render, sort_keys=True))
+#: short names of the knobs in labels
+_KNOB_NAMES = {"march.steps": "steps", "grid.resolution": "res"}
 
 
-def _march(steps: int) -> Setting:
-    return _setting("march", {"method": "march", "march": {"steps": steps}})
+@dataclass(frozen=True, eq=False)
+class Family:
+    """A line of settings: a render object with one knob (a dotted path into it) swept over
+    `values` (the full report), `smoke`, `flicker` and `film` (the sections' subsets). Without
+    a knob the family is one setting, in every section. `requires` ("Class.field" of
+    isomarch.server.render.scene): the family is left out unless that model has that field."""
+
+    name: str
+    render: dict
+    knob: str | None = None
+    values: tuple = ()
+    smoke: tuple = ()
+    flicker: tuple = ()
+    film: tuple = ()
+    requires: str | None = None
+
+    def available(self) -> bool:
+        if self.requires is None:
+            return True
+        from isomarch.server.render import scene as scene_model
+
+        cls, name = self.requires.split(".")
+        model = getattr(scene_model, cls, None)
+        return model is not None and name in getattr(model, "model_fields", {})
+
+    @property
+    def method(self) -> str:
+        return self.render["method"]
+
+    def settings(self, section: str = "values") -> list[Setting]:
+        """The family's settings for one section: "values" (the full sweep), "smoke",
+        "flicker" or "film"."""
+        if self.knob is None:
+            return [Setting(self.name, self.name, json.dumps(self.render, sort_keys=True))]
+        out = []
+        *path, last = self.knob.split(".")
+        for v in getattr(self, section):
+            r = copy.deepcopy(self.render)
+            node = r
+            for k in path:
+                node = node.setdefault(k, {})
+            node[last] = v
+            label = f"{self.name} {_KNOB_NAMES.get(self.knob, last)}={v}"
+            out.append(Setting(self.name, label, json.dumps(r, sort_keys=True)))
+        return out
 
 
-def _grid(family: str, res: int, sub: int, refine: int) -> Setting:
-    return _setting(
-        family,
-        {
-            "method": "grid",
-            "grid": {"resolution": res, "substeps": sub},
-            "refine_iters": refine,
-        },
-    )
+#: the grid's resolutions and march's step counts of the full sweep: 6 points each
+RESOLUTIONS = (20, 40, 80, 160, 320, 640)
+STEPS = (20, 40, 80, 160, 640, 2560)
+
+#: The families of the sweep. Adding a method or a knob is one line here; `requires` keeps a
+#: line out until the scene model has its field.
+FAMILIES = [
+    Family("march", {"method": "march"}, "march.steps", STEPS, smoke=(80, 320),
+           flicker=(80, 640), film=(160, 640)),
+    Family("grid", {"method": "grid", "refine_iters": 8}, "grid.resolution", RESOLUTIONS,
+           smoke=(40, 160), flicker=(40, 160), film=(160,)),
+    Family("grid refine=0", {"method": "grid", "refine_iters": 0}, "grid.resolution",
+           RESOLUTIONS, smoke=(40, 160), flicker=(160,)),
+    Family("segment", {"method": "segment"}, requires="RenderSettings.segment"),
+    Family("grid no_miss", {"method": "grid", "refine_iters": 8, "grid": {"no_miss": True}},
+           "grid.resolution", RESOLUTIONS, smoke=(40, 160), flicker=(40, 160), film=(160,),
+           requires="GridSettings.no_miss"),
+]
+
+
+def families() -> list[Family]:
+    """The families whose fields the scene model has now."""
+    return [f for f in FAMILIES if f.available()]
 
 
 def sweep(smoke: bool) -> list[list[Setting]]:
-    """The families of settings, each from cheap to fine."""
-    if smoke:
-        return [
-            [_march(n) for n in (80, 320)],
-            [_grid("grid sub=4", r, 4, 8) for r in (40, 160)],
-            [_grid("grid sub=4 refine=0", r, 4, 0) for r in (40, 160)],
-        ]
-    res = (20, 40, 80, 160, 320, 640)
-    return [
-        [_march(n) for n in (10, 20, 40, 80, 160, 320, 640, 1280, 2560)],
-        [_grid("grid sub=4", r, 4, 8) for r in res],
-        [_grid("grid sub=1", r, 1, 8) for r in res],
-        [_grid("grid sub=4 refine=0", r, 4, 0) for r in res],
-        [_grid("grid res=160", 160, s, 8) for s in (1, 2, 4, 8, 16)],
-    ]
+    """The available families' settings, each from cheap to fine."""
+    return [f.settings("smoke" if smoke else "values") for f in families()]
+
+
+def default_labels() -> set[str]:
+    """The labels of the settings a document without a render object gets (grid and march)."""
+    out = set()
+    for f in families():
+        for s in f.settings("values"):
+            r = s.render_doc
+            if r == {"method": "march", "march": {"steps": DEFAULT_MARCH_STEPS}} or r == {
+                "method": "grid",
+                "grid": {"resolution": DEFAULT_GRID["resolution"]},
+                "refine_iters": DEFAULT_GRID["refine_iters"],
+            }:
+                out.add(s.label)
+    return out
 
 
 def _render_object(setting: Setting) -> dict:
-    r = setting.render_doc
-    if r["method"] == "march":
-        return {"method": "march", "march": r["march"], "channels": ["N", "T"]}
-    return {**r, "channels": ["N", "T"]}
+    return {**setting.render_doc, "channels": ["N", "T"]}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -179,7 +259,7 @@ def off_surface(channels: dict[str, np.ndarray], scene, size: float) -> int:
     rebuilt from the T channel (no reference needed)."""
     from isomarch.server.render.reference import field_gradient, field_value
 
-    a = channels["A"] > 0.5
+    a = channels["A"] >= 0.5
     if not a.any():
         return 0
     d = scene.camera.ray_directions()[a]
@@ -191,23 +271,38 @@ def off_surface(channels: dict[str, np.ndarray], scene, size: float) -> int:
     return int(np.sum(~(dist <= OFF_SURFACE * size)))
 
 
+def meets_bar(e: dict[str, Any]) -> bool:
+    """The bar, from a run's errors: coverage, depth p99, gross pixels, finite values."""
+    d99 = e["depth"]["p99"]
+    depth_ok = (d99 is not None and d99 < BAR_DEPTH_P99) or (d99 is None
+                                                            and e["reference_hits"] == 0)
+    return bool(depth_ok and e["coverage"] < BAR_COVERAGE and e["gross_pixels"] <= BAR_GROSS
+                and not e["nonfinite"])
+
+
 def errors(channels: dict[str, np.ndarray], ref, size: float) -> dict[str, Any]:
-    """Coverage, depth and normal errors of a frame's channels against a ReferenceImage."""
+    """Coverage, depth, gross and normal errors of a frame's channels against a ReferenceImage
+    (channels and reference of the same pixels)."""
     nonfinite = sorted(k for k, v in channels.items() if not np.all(np.isfinite(v)))
-    a = channels["A"] > 0.5
+    a = channels["A"] >= 0.5
     npix = a.size
     both = a & ref.hit
     z = channels["Z"][both].astype(np.float64)
     dz = np.abs(z - ref.depth[both]) / size
     dz = np.where(np.isfinite(dz), dz, np.inf)
+    miss = int(np.sum(ref.hit & ~a))
+    false = int(np.sum(a & ~ref.hit))
+    gross_depth = int(np.sum(dz > GROSS_DEPTH))
     out: dict[str, Any] = {
         "pixels": int(npix),
         "reference_hits": int(ref.hit.sum()),
         "coverage": float(np.mean(a != ref.hit)),
-        "misses": float(np.sum(ref.hit & ~a) / npix),
-        "false_hits": float(np.sum(a & ~ref.hit) / npix),
-        "miss_pixels": int(np.sum(ref.hit & ~a)),
-        "false_hit_pixels": int(np.sum(a & ~ref.hit)),
+        "misses": float(miss / npix),
+        "false_hits": float(false / npix),
+        "miss_pixels": miss,
+        "false_hit_pixels": false,
+        "gross_depth_pixels": gross_depth,
+        "gross_pixels": miss + false + gross_depth,
         "depth": _stats(dz),
         "depth_over_1e-2": float(np.sum(dz > 1e-2) / npix),
         "normal_deg": {"mean": None, "p99": None, "max": None},
@@ -220,9 +315,7 @@ def errors(channels: dict[str, np.ndarray], ref, size: float) -> dict[str, Any]:
         nn = np.linalg.norm(n[ok], axis=1)
         cos = np.sum(n[ok] * nr[ok], axis=1) / np.where(nn > 0, nn, 1.0)
         out["normal_deg"] = _stats(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-    d99 = out["depth"]["p99"]
-    depth_ok = (d99 is not None and d99 < BAR_DEPTH_P99) or (d99 is None and not ref.hit.any())
-    out["meets_bar"] = bool(depth_ok and out["coverage"] < BAR_COVERAGE and not nonfinite)
+    out["meets_bar"] = meets_bar(out)
     return out
 
 
@@ -232,22 +325,21 @@ def errors(channels: dict[str, np.ndarray], ref, size: float) -> dict[str, Any]:
 
 
 def timed(renderer, scene, repeat: int, warmup: bool) -> tuple[Any, dict[str, Any]]:
-    """Renders `scene` (one warm-up run unless told not to, then `repeat` timed runs) and
-    returns the last frame and the medians of its statistics' times."""
+    """Renders `scene`: one untimed warm-up run (unless told not to), then `repeat` timed runs,
+    the same for every setting; returns the last frame and the medians of its statistics'
+    times."""
+    if warmup:
+        renderer.render(scene)
     runs = []
-    frame = renderer.render(scene)
-    if not warmup:
+    for _ in range(repeat):
+        frame = renderer.render(scene)
         runs.append(frame.stats)
-    else:
-        n = 1 if frame.stats["total_s"] > LONG_S else repeat
-        for _ in range(n):
-            frame = renderer.render(scene)
-            runs.append(frame.stats)
-    med = {
+    med: dict[str, Any] = {
         k: statistics.median(float(r.get(k, 0.0)) for r in runs)
         for k in ("total_s", "field_s", "prep_s", "render_s", "build_s")
     }
     med["runs"] = len(runs)
+    med["warmup_runs"] = int(warmup)
     med["all_total_s"] = [float(r["total_s"]) for r in runs]
     med["corners_evaluated"] = int(frame.stats.get("corners_evaluated", 0))
     return frame, med
@@ -259,8 +351,22 @@ def film_time(t: dict[str, Any], pixels: int) -> float:
     return fixed + t["render_s"] * (FILM[0] * FILM[1]) / pixels
 
 
+def _with_size(doc: dict, w: int, h: int) -> dict:
+    return {**doc, "camera": {**doc["camera"], "width": int(w), "height": int(h)}}
+
+
+def _g(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2e}"
+
+
+def _err_line(e: dict[str, Any]) -> str:
+    return (f"cov {100 * e['coverage']:.3f}% (miss {e['miss_pixels']}, false "
+            f"{e['false_hit_pixels']})  depth p99 {_g(e['depth']['p99'])} max "
+            f"{_g(e['depth']['max'])}  gross {e['gross_pixels']}")
+
+
 # ---------------------------------------------------------------------------------------------
-# One case
+# One case of the sweep
 # ---------------------------------------------------------------------------------------------
 
 
@@ -270,7 +376,7 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
 
     w = max(8, round(size[0] * case.image_scale))
     h = max(8, round(size[1] * case.image_scale))
-    doc = {**case.doc, "camera": {**case.doc["camera"], "width": w, "height": h}}
+    doc = _with_size(case.doc, w, h)
     length = case.scene_size()
     t0 = time.perf_counter()
     ref = render_reference(Scene.model_validate(doc),
@@ -281,6 +387,7 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
     both = ref.hit & fine.hit
     self_check = {
         "coverage": float(np.mean(ref.hit != fine.hit)),
+        "coverage_pixels": int(np.sum(ref.hit != fine.hit)),
         "depth_max": float(np.max(np.abs(ref.depth[both] - fine.depth[both]), initial=0.0))
         / length,
     }
@@ -309,7 +416,7 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
         for i, setting in enumerate(family):
             key = setting.key()
             if key in done:  # the same render object in another family: measured once
-                row = {**done[key], "family": setting.family}
+                row = {**done[key], "family": setting.family, "label": setting.label}
                 out["runs"].append(row)
                 prev_t = row["time"]["total_s"] if row.get("time") else prev_t
                 continue
@@ -336,9 +443,7 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
             out["runs"].append(row)
             done[key] = row
             e = row["error"]
-            log(f"  {setting.label:34s} {tm['total_s']:7.3f}s  cov {100 * e['coverage']:.3f}% "
-                f"(miss {e['miss_pixels']}, false {e['false_hit_pixels']})  depth p99 "
-                f"{_g(e['depth']['p99'])} max {_g(e['depth']['max'])}  normal p99 "
+            log(f"  {setting.label:28s} {tm['total_s']:7.3f}s  {_err_line(e)}  normal p99 "
                 f"{_g(e['normal_deg']['p99'])}  off-surface {e['off_surface_pixels']}"
                 f"{'  NONFINITE ' + str(e['nonfinite']) if e['nonfinite'] else ''}"
                 f"{'  *' if e['meets_bar'] else ''}")
@@ -356,19 +461,33 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
     return out
 
 
-def _g(x: float | None) -> str:
-    return "-" if x is None else f"{x:.2e}"
-
-
 def _best(rows: list[dict]) -> dict | None:
     ok = [r for r in rows if r.get("time") and r["error"]["meets_bar"]]
     return min(ok, key=lambda r: r["time"]["total_s"]) if ok else None
 
 
+def _closest(rows: list[dict]) -> dict | None:
+    """The run nearest the bar: fewest gross pixels, then smallest coverage, then depth p99."""
+    ok = [r for r in rows if r.get("time")]
+    if not ok:
+        return None
+    p99 = [r["error"]["depth"]["p99"] for r in ok]
+    return min(zip(ok, p99), key=lambda x: (x[0]["error"]["gross_pixels"],
+                                            x[0]["error"]["coverage"],
+                                            x[1] if x[1] is not None else 0.0))[0]
+
+
+def _brief(r: dict) -> dict[str, Any]:
+    e = r["error"]
+    return {"label": r["label"], "s": r["time"]["total_s"], "coverage": e["coverage"],
+            "depth_p99": e["depth"]["p99"], "depth_max": e["depth"]["max"],
+            "gross_pixels": e["gross_pixels"]}
+
+
 def summarize(case: dict[str, Any]) -> None:
-    """Adds the fastest settings meeting the bar, speedups and flags to a case's result."""
-    runs = {r["label"]: r for r in case["runs"]}.values()  # one row per setting
-    runs = list(runs)
+    """Adds the fastest settings meeting the bar (overall, per method, per family), speedups
+    and flags to a case's result."""
+    runs = list({r["label"]: r for r in case["runs"]}.values())  # one row per setting
     best = _best(runs)
     march = [r for r in runs if r["method"] == "march"]
     grid = [r for r in runs if r["method"] == "grid"]
@@ -384,12 +503,27 @@ def summarize(case: dict[str, Any]) -> None:
         "speedup": None,
         "grid_speedup": None,
         "grid_speedup_film": None,
+        "families": {},
     }
     if best and mbest:
         s["speedup"] = mbest["time"]["total_s"] / best["time"]["total_s"]
     if gbest and mbest:
         s["grid_speedup"] = mbest["time"]["total_s"] / gbest["time"]["total_s"]
         s["grid_speedup_film"] = film_time(mbest["time"], pixels) / film_time(gbest["time"], pixels)
+    for fam in dict.fromkeys(r["family"] for r in runs):
+        rows = [r for r in runs if r["family"] == fam]
+        fb, close = _best(rows), _closest(rows)
+        s["families"][fam] = {
+            "method": rows[0]["method"],
+            "settings": len(rows),
+            "measured": sum(1 for r in rows if r.get("time")),
+            "meeting": sum(1 for r in rows if r.get("time") and r["error"]["meets_bar"]),
+            "best": fb and fb["label"],
+            "best_s": fb and fb["time"]["total_s"],
+            "vs_march": (mbest["time"]["total_s"] / fb["time"]["total_s"]) if fb and mbest
+            else None,
+            "closest": None if fb or close is None else _brief(close),
+        }
     finest = max((r for r in march if r.get("time")), key=lambda r: r["render"]["march"]["steps"],
                  default=None)
     if finest is not None and mbest is None:
@@ -397,6 +531,7 @@ def summarize(case: dict[str, Any]) -> None:
         s["march_finest_error"] = {
             "coverage": finest["error"]["coverage"],
             "depth_p99": finest["error"]["depth"]["p99"],
+            "gross_pixels": finest["error"]["gross_pixels"],
         }
     case["summary"] = s
     flags = []
@@ -405,20 +540,20 @@ def summarize(case: dict[str, Any]) -> None:
             flags.append(f"{r['label']}: crash: {r['crash']}")
         elif r["error"]["nonfinite"]:
             flags.append(f"{r['label']}: non-finite values in {', '.join(r['error']['nonfinite'])}")
-    # A p99 bar lets 1% of the pixels be wrong by any amount: flag wrong roots (depth errors
-    # over 1e-2 of the size) at the defaults and at the fastest setting meeting the bar.
-    watch = {best and best["label"], _march(DEFAULT_MARCH_STEPS).label,
-             _grid("", DEFAULT_GRID["resolution"], DEFAULT_GRID["substeps"],
-                   DEFAULT_GRID["refine_iters"]).label}
+    # Wrong roots at the defaults and at the fastest setting meeting the bar (which has no gross
+    # pixel by the bar, but may still have off-surface hits by the field at its T channel).
+    defaults = default_labels()
+    watch = {best and best["label"], *defaults}
     for r in runs:
         if not r.get("time") or r["label"] not in watch:
             continue
         e = r["error"]
-        dmax = e["depth"]["max"]
-        if dmax is not None and dmax > 1e-2:
-            n = int(round(e["depth_over_1e-2"] * e["pixels"]))
-            flags.append(f"{r['label']}: depth max {dmax:.3g} of the size (p99 "
-                         f"{_g(e['depth']['p99'])}): {n} pixels off by more than 1e-2")
+        if e["gross_pixels"]:
+            what = " (default)" if r["label"] in defaults else ""
+            flags.append(f"{r['label']}{what}: {e['gross_pixels']} gross pixels ("
+                         f"{e['miss_pixels']} misses, {e['false_hit_pixels']} false hits, "
+                         f"{e['gross_depth_pixels']} depth errors over {GROSS_DEPTH:g} of the "
+                         f"size; depth max {_g(e['depth']['max'])})")
         if e.get("off_surface_pixels"):
             flags.append(f"{r['label']}: {e['off_surface_pixels']} hits off the surface "
                          f"(|F - T| / |grad F| over {OFF_SURFACE:g} of the size)")
@@ -426,7 +561,158 @@ def summarize(case: dict[str, Any]) -> None:
     if sc["coverage"] > BAR_COVERAGE / 2 or sc["depth_max"] > BAR_DEPTH_P99 / 10:
         flags.append(f"the reference at h and h/2 disagree: coverage {100 * sc['coverage']:.3f}%, "
                      f"depth max {sc['depth_max']:.2e}: errors here are partly the reference's")
+    elif sc.get("coverage_pixels"):
+        flags.append(f"the reference at h and h/2 disagree on {sc['coverage_pixels']} pixels: "
+                     "as many gross pixels here may be the reference's")
     case["flags"] = sorted(set(flags))
+
+
+# ---------------------------------------------------------------------------------------------
+# Flicker: animated cases
+# ---------------------------------------------------------------------------------------------
+
+
+def flicker_metrics(cov: list[np.ndarray], z: list[np.ndarray], ref_hit: list[np.ndarray],
+                    ref_depth: list[np.ndarray], size: float) -> dict[str, Any]:
+    """Temporal errors of a sequence of frames (coverage masks and Z) against the reference's.
+
+    flip_share: pixels whose coverage changes between consecutive frames while the
+    reference's does not, over (frame pairs x pixels); depth_noise: per frame pair, the p99 over
+    the pixels both frames and both references cover of |(Z1 - Z0) - (Zref1 - Zref0)| / size;
+    its mean over the pairs and the max over every such pixel."""
+    pairs = len(cov) - 1
+    npix = cov[0].size
+    flips = ref_flips = stuck = 0
+    p99s, dmax = [], 0.0
+    for k in range(pairs):
+        steady = ref_hit[k] == ref_hit[k + 1]
+        flips += int(np.sum((cov[k] != cov[k + 1]) & steady))
+        ref_flips += int(np.sum(~steady))
+        stuck += int(np.sum((cov[k] == cov[k + 1]) & ~steady))
+        all_cover = cov[k] & cov[k + 1] & ref_hit[k] & ref_hit[k + 1]
+        if all_cover.any():
+            dz = (z[k + 1][all_cover].astype(np.float64) - z[k][all_cover]) - (
+                ref_depth[k + 1][all_cover] - ref_depth[k][all_cover])
+            dz = np.abs(dz) / size
+            dz = np.where(np.isfinite(dz), dz, np.inf)
+            p99s.append(float(np.percentile(dz, 99)))
+            dmax = max(dmax, float(dz.max()))
+    return {
+        "frame_pairs": pairs,
+        "flip_pixels": flips,
+        "flip_share": flips / (pairs * npix) if pairs else 0.0,
+        "reference_flip_pixels": ref_flips,
+        "unflipped_pixels": stuck,
+        "depth_noise_p99_mean": float(np.mean(p99s)) if p99s else None,
+        "depth_noise_max": dmax if p99s else None,
+    }
+
+
+def flicker_settings(smoke: bool) -> list[Setting]:
+    return [s for f in families() for s in f.settings("smoke" if smoke else "flicker")]
+
+
+def run_flicker(renderer, anim, args, log) -> dict[str, Any]:
+    from isomarch.server.render.reference import render_reference
+    from isomarch.server.render.scene import Scene
+
+    docs = anim.frames
+    length = anim.scene_size()
+    w, h = docs[0]["camera"]["width"], docs[0]["camera"]["height"]
+    t0 = time.perf_counter()
+    refs = [render_reference(Scene.model_validate(d)) for d in docs]
+    ref_s = time.perf_counter() - t0
+    out: dict[str, Any] = {
+        "name": anim.name,
+        "about": anim.about,
+        "frames": len(docs),
+        "width": w,
+        "height": h,
+        "size": length,
+        "reference_s": ref_s,
+        "reference_flip_pixels": int(sum(np.sum(refs[k].hit != refs[k + 1].hit)
+                                         for k in range(len(refs) - 1))),
+        "runs": [],
+    }
+    log(f"{anim.name}: {len(docs)} frames of {w}x{h}, references {ref_s:.2f}s, "
+        f"{out['reference_flip_pixels']} reference coverage flips")
+    for setting in flicker_settings(args.smoke):
+        row: dict[str, Any] = {"family": setting.family, "label": setting.label,
+                               "method": setting.method, "render": setting.render_doc}
+        try:
+            cov, z, errs, secs = [], [], [], []
+            for d, ref in zip(docs, refs):
+                scene = Scene.model_validate({**d, "render": _render_object(setting)})
+                frame = renderer.render(scene)
+                secs.append(float(frame.stats["total_s"]))
+                cov.append(frame.channels["A"] >= 0.5)
+                z.append(frame.channels["Z"])
+                errs.append(errors(frame.channels, ref, length))
+        except Exception as exc:
+            row["crash"] = f"{type(exc).__name__}: {exc}"
+            out["runs"].append(row)
+            log(f"  {setting.label}: CRASH {row['crash']}")
+            continue
+        row.update(flicker_metrics(cov, z, [r.hit for r in refs], [r.depth for r in refs],
+                                   length))
+        p99 = [e["depth"]["p99"] for e in errs if e["depth"]["p99"] is not None]
+        row.update(
+            coverage_mean=float(np.mean([e["coverage"] for e in errs])),
+            depth_p99_mean=float(np.mean(p99)) if p99 else None,
+            gross_pixels=int(sum(e["gross_pixels"] for e in errs)),
+            gross_pixels_max_frame=int(max(e["gross_pixels"] for e in errs)),
+            frame_s_median=statistics.median(secs),
+        )
+        out["runs"].append(row)
+        log(f"  {setting.label:28s} flips {row['flip_pixels']} ({100 * row['flip_share']:.3f}%) "
+            f"depth noise p99 {_g(row['depth_noise_p99_mean'])} max "
+            f"{_g(row['depth_noise_max'])}  gross (all frames) {row['gross_pixels']}")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Film: headline cases at 1280x720
+# ---------------------------------------------------------------------------------------------
+
+
+def film_settings() -> list[Setting]:
+    return [s for f in families() for s in f.settings("film")]
+
+
+def run_film(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]:
+    from isomarch.server.render.reference import render_reference
+    from isomarch.server.render.scene import Scene
+
+    doc = _with_size(case.doc, *size)
+    length = case.scene_size()
+    t0 = time.perf_counter()
+    ref = render_reference(Scene.model_validate(doc),
+                           samples_per_unit=case.reference_samples_per_unit)
+    ref_s = time.perf_counter() - t0
+    out: dict[str, Any] = {"name": case.name, "about": case.about, "width": size[0],
+                           "height": size[1], "vertices": len(doc["mesh"]["vertices"]),
+                           "size": length, "reference_s": ref_s,
+                           "reference_hit_fraction": float(ref.hit.mean()), "runs": []}
+    log(f"film {case.name}: {size[0]}x{size[1]}, reference {ref_s:.2f}s, "
+        f"{100 * ref.hit.mean():.1f}% hit")
+    for setting in film_settings():
+        row: dict[str, Any] = {"family": setting.family, "label": setting.label,
+                               "method": setting.method, "render": setting.render_doc}
+        scene = Scene.model_validate({**doc, "render": _render_object(setting)})
+        try:
+            frame, tm = timed(renderer, scene, args.repeat, not args.no_warmup)
+        except Exception as exc:
+            row["time"] = None
+            row["crash"] = f"{type(exc).__name__}: {exc}"
+            out["runs"].append(row)
+            log(f"  {setting.label}: CRASH {row['crash']}")
+            continue
+        row["time"] = tm
+        row["error"] = errors(frame.channels, ref, length)
+        out["runs"].append(row)
+        log(f"  {setting.label:28s} {tm['total_s']:7.3f}s  {_err_line(row['error'])}"
+            f"{'  *' if row['error']['meets_bar'] else ''}")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -441,22 +727,23 @@ def plot_case(case: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     npix = case["width"] * case["height"]
-    floors = {"depth": 1e-9, "coverage": 50.0 / npix, "normal": 1e-3}
+    floors = {"depth": 1e-9, "coverage": 50.0 / npix, "gross": 0.5, "normal": 1e-3}
     panels = [
         ("depth", "depth error p99 / size", lambda e: e["depth"]["p99"], BAR_DEPTH_P99),
         ("coverage", "coverage disagreement (% pixels)", lambda e: 100 * e["coverage"],
          100 * BAR_COVERAGE),
+        ("gross", "gross pixels (count; bar: none)", lambda e: e["gross_pixels"], None),
         ("normal", "normal error p99 (degrees)", lambda e: e["normal_deg"]["p99"], None),
     ]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.4))
-    families: dict[str, list[dict]] = {}
+    fig, axes = plt.subplots(1, len(panels), figsize=(19, 4.4))
+    fams: dict[str, list[dict]] = {}
     for r in case["runs"]:
         if r.get("time"):
-            families.setdefault(r["family"], []).append(r)
+            fams.setdefault(r["family"], []).append(r)
     styles = ["o-", "s-", "^-", "v-", "D-", "x-"]
     best = case["summary"]["best"]
     for ax, (key, title, get, bar) in zip(axes, panels):
-        for k, (fam, rows) in enumerate(families.items()):
+        for k, (fam, rows) in enumerate(fams.items()):
             xs = [r["time"]["total_s"] for r in rows]
             ys = [get(r["error"]) for r in rows]
             ys = [floors[key] if (y is None or y <= 0) else y for y in ys]
@@ -492,13 +779,92 @@ def _t(x: float | None) -> str:
     return "-" if x is None else f"{x:.3g}"
 
 
+def _x(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3g}x"
+
+
+def _summary_lines(report: dict[str, Any]) -> list[str]:
+    lines = [
+        "| case | px | family | meet the bar | fastest meeting the bar (or closest) | s "
+        "| coverage % | depth p99 | gross px | vs fastest march meeting it |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in report["cases"]:
+        for fam, f in c["summary"]["families"].items():
+            row = next((r for r in c["runs"] if r["label"] == f["best"]), None)
+            if row is not None:
+                b = _brief(row)
+                name = f"**{b['label']}**" if b["label"] == c["summary"]["best"] else b["label"]
+            elif f["closest"] is not None:
+                b = f["closest"]
+                name = f"none (closest: {b['label']})"
+            else:
+                b, name = None, "none (crashed)"
+            lines.append(
+                f"| {c['name']} | {c['width']}x{c['height']} | {fam} | "
+                f"{f['meeting']}/{f['settings']} | {name} | {_t(b and b['s'])} | "
+                f"{_pct(b and b['coverage'])} | {_g(b and b['depth_p99'])} | "
+                f"{b['gross_pixels'] if b else '-'} | {_x(f['vs_march'])} |"
+            )
+    return lines
+
+
+def _flicker_lines(report: dict[str, Any]) -> list[str]:
+    lines = [
+        "| animation | px x frames | setting | flips % (reference steady) | flip px "
+        "| temporal depth noise p99 (mean over pairs) | temporal depth noise max "
+        "| coverage % (mean) | depth p99 (mean) | gross px (all frames) | gross px (worst frame) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for a in report["flicker"]:
+        for r in a["runs"]:
+            px = f"{a['width']}x{a['height']} x {a['frames']}"
+            if "crash" in r:
+                lines.append(f"| {a['name']} | {px} | {r['label']} | crash: {r['crash']} |"
+                             + " |" * 7)
+                continue
+            lines.append(
+                f"| {a['name']} | {px} | {r['label']} | {_pct(r['flip_share'])} | "
+                f"{r['flip_pixels']} | {_g(r['depth_noise_p99_mean'])} | "
+                f"{_g(r['depth_noise_max'])} | {_pct(r['coverage_mean'])} | "
+                f"{_g(r['depth_p99_mean'])} | {r['gross_pixels']} | "
+                f"{r['gross_pixels_max_frame']} |"
+            )
+    return lines
+
+
+def _film_lines(report: dict[str, Any]) -> list[str]:
+    lines = [
+        "| case | px | setting | s (median) | x march steps=640 | coverage % | depth p99 "
+        "| depth max | gross px | bar |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in report["film"]:
+        ref = next((r for r in c["runs"] if r.get("time") and r["render"] == {
+            "method": "march", "march": {"steps": DEFAULT_MARCH_STEPS}}), None)
+        for r in c["runs"]:
+            px = f"{c['width']}x{c['height']}"
+            if not r.get("time"):
+                lines.append(f"| {c['name']} | {px} | {r['label']} | crash: {r['crash']} |"
+                             + " |" * 6)
+                continue
+            e, t = r["error"], r["time"]["total_s"]
+            lines.append(
+                f"| {c['name']} | {px} | {r['label']} | {t:.3g} | "
+                f"{_x(ref['time']['total_s'] / t if ref else None)} | {_pct(e['coverage'])} | "
+                f"{_g(e['depth']['p99'])} | {_g(e['depth']['max'])} | {e['gross_pixels']} | "
+                f"{'yes' if e['meets_bar'] else ''}{' NON-FINITE' if e['nonfinite'] else ''} |"
+            )
+    return lines
+
+
 def write_markdown(report: dict[str, Any], path: Path) -> None:
     m = report["meta"]
     timing = (
-        f"{m['repeat']} runs after a warm-up (one run after it where the warm-up took over "
-        f"{LONG_S:g} s)"
+        f"{m['repeat']} timed run(s) after one untimed warm-up run, for every setting"
         if m["warmup"]
-        else f"{m['repeat']} run(s) without a warm-up (first launches include PoCL's JIT)"
+        else f"{m['repeat']} run(s) without a warm-up, for every setting (first launches "
+        "include PoCL's JIT)"
     )
     start, end = m["git"], m.get("git_end", m["git"])
     changed = []
@@ -512,6 +878,10 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
             "",
         ]
     dirty = " with uncommitted changes in server/ or kernels/" if m["git"]["renderer_dirty"] else ""
+    fams = "; ".join(f"{f['name']}: {', '.join(f['settings'])}" for f in m["families"])
+    left = ("; not in the scene model yet, so left out: " + ", ".join(
+        f"{f['name']} (needs {f['requires']})" for f in m["families_left_out"])
+        if m["families_left_out"] else "")
     lines = [
         "# Work-precision report",
         "",
@@ -523,32 +893,72 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
         f" Command: `{m['command']}` ({m['elapsed_s']:.0f} s).",
         "",
         *changed,
-        f"The bar: depth error p99 below {BAR_DEPTH_P99:g} of the case's size and coverage "
-        f"disagreement below {100 * BAR_COVERAGE:g}% of the pixels. Times are the median "
-        f"`total_s` of {timing}. 'vs march' is the cheapest march setting meeting the bar "
-        "divided by the fastest setting meeting it; 'grid at 1280x720' extrapolates both "
-        "(per-frame part + render_s per pixel), an estimate. The machine is shared: times carry "
-        "its load.",
+        f"The bar: coverage disagreement below {100 * BAR_COVERAGE:g}% of the pixels, depth "
+        f"error p99 below {BAR_DEPTH_P99:g} of the case's size, and no gross pixel (a count: "
+        f"coverage disagreements plus pixels both cover whose depth error is over "
+        f"{GROSS_DEPTH:g} of the size; FIELD.md section 8). Times are the median `total_s` of "
+        f"{timing}. The machine is shared: times carry its load.",
         "",
-        "| case | px | fastest meeting the bar | s | cheapest march meeting it | s | vs march "
-        "| fastest grid meeting it | s | grid vs march | grid vs march at 1280x720 (est.) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        f"Families of settings (the whole sweep is in each case's table): {fams}{left}.",
+        "",
+        "## Summary",
+        "",
+        "Per case and family: how many of its settings meet the bar, the fastest that does (in "
+        "bold where it is the fastest of all) with its errors, or where none does the closest "
+        "one (fewest gross pixels, then coverage) with its errors; 'vs fastest march' is the "
+        "fastest march setting meeting the bar divided by this one.",
+        "",
+        *_summary_lines(report),
+        "",
+        "Grid against march at the cases' size, and extrapolated to 1280x720 (per-frame part + "
+        "render_s per pixel; an estimate, see the film section for measured times):",
+        "",
+        "| case | px | fastest grid meeting the bar | s | fastest march meeting it | s "
+        "| grid vs march | at 1280x720 (est.) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for c in report["cases"]:
         s = c["summary"]
         march = s["march_best"] or (
             f"none up to {s.get('march_finest', '-')}" if s.get("march_finest") else "none")
         lines.append(
-            f"| {c['name']} | {c['width']}x{c['height']} | {s['best'] or 'none'} | "
-            f"{_t(s['best_s'])} | {march} | {_t(s['march_best_s'])} | "
-            f"{_t(s['speedup'])}{'x' if s['speedup'] else ''} | {s['grid_best'] or 'none'} | "
-            f"{_t(s['grid_best_s'])} | {_t(s['grid_speedup'])}{'x' if s['grid_speedup'] else ''} "
-            f"| {_t(s['grid_speedup_film'])}{'x' if s['grid_speedup_film'] else ''} |"
+            f"| {c['name']} | {c['width']}x{c['height']} | {s['grid_best'] or 'none'} | "
+            f"{_t(s['grid_best_s'])} | {march} | {_t(s['march_best_s'])} | "
+            f"{_x(s['grid_speedup'])} | {_x(s['grid_speedup_film'])} |"
         )
+    if report.get("flicker"):
+        fm = m["flicker"]
+        lines += [
+            "", "## Flicker (animated cases)", "",
+            f"{fm['frames']} frames of {fm['size']}, one run per frame. 'flips': pixels whose "
+            "coverage changes between consecutive frames while the reference's does not, as a "
+            "share of (frame pairs x pixels); temporal depth noise: per frame pair, the p99 of "
+            "|dZ - dZ_ref| / size over the pixels both frames and both references cover, "
+            "averaged over the pairs (and its max over all of them); coverage, depth p99 and "
+            "gross pixels are each frame's against its reference.",
+            "",
+        ]
+        for a in report["flicker"]:
+            lines.append(f"- **{a['name']}**: {a['about']}; reference {a['reference_s']:.2f} s "
+                         f"for the frames, {a['reference_flip_pixels']} reference coverage "
+                         "flips.")
+        lines += ["", *_flicker_lines(report)]
+    if report.get("film"):
+        lines += [
+            "", "## Film: headline cases measured", "",
+            f"At {m['film']['size']}, against the reference at that size: "
+            f"{timing}; 'x march steps=640': the default march's time over this one's.",
+            "",
+        ]
+        for c in report["film"]:
+            lines.append(f"- **{c['name']}**: {c['about']}; {c['vertices']} vertices, "
+                         f"reference {c['reference_s']:.2f} s, "
+                         f"{100 * c['reference_hit_fraction']:.1f}% of pixels hit.")
+        lines += ["", *_film_lines(report)]
     flagged = [c for c in report["cases"] if c["flags"]]
     lines += ["", "## Flags", ""]
     if not flagged:
-        lines.append("None: no crash, no non-finite value, no depth error over 1e-2 of the size.")
+        lines.append("None: no crash, no non-finite value, no gross pixel at the defaults.")
     for c in flagged:
         lines.append(f"- **{c['name']}**")
         lines += [f"  - {f}" for f in c["flags"]]
@@ -567,8 +977,8 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
             "",
             f"![{c['name']}]({c['name']}.png)",
             "",
-            "| setting | s (median) | prep s | render s | coverage % | misses % | false hits % "
-            "| depth mean | depth p99 | depth max | normal p99 deg | normal max deg | off-surface "
+            "| setting | s (median) | prep s | render s | coverage % | misses px | false hits px "
+            "| depth p99 | depth max | gross px | depth mean | normal p99 deg | off-surface "
             "hits | bar |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
@@ -583,11 +993,10 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
             t, e = r["time"], r["error"]
             lines.append(
                 f"| {r['label']} | {t['total_s']:.3g} | {t['field_s'] + t['prep_s']:.3g} | "
-                f"{t['render_s']:.3g} | {_pct(e['coverage'])} | {_pct(e['misses'])} | "
-                f"{_pct(e['false_hits'])} | {_g(e['depth']['mean'])} | {_g(e['depth']['p99'])} | "
-                f"{_g(e['depth']['max'])} | {_t(e['normal_deg']['p99'])} | "
-                f"{_t(e['normal_deg']['max'])} | {e.get('off_surface_pixels', '-')} | "
-                f"{'yes' if e['meets_bar'] else ''}"
+                f"{t['render_s']:.3g} | {_pct(e['coverage'])} | {e['miss_pixels']} | "
+                f"{e['false_hit_pixels']} | {_g(e['depth']['p99'])} | {_g(e['depth']['max'])} | "
+                f"{e['gross_pixels']} | {_g(e['depth']['mean'])} | {_t(e['normal_deg']['p99'])} "
+                f"| {e.get('off_surface_pixels', '-')} | {'yes' if e['meets_bar'] else ''}"
                 f"{' NON-FINITE' if e['nonfinite'] else ''} |"
             )
         if c["skipped"]:
@@ -618,6 +1027,7 @@ def meta(renderer, args) -> dict[str, Any]:
     import pyopencl as cl
 
     dev = renderer.device
+    section = "smoke" if args.smoke else "values"
     return {
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "device": renderer.device_name,
@@ -638,21 +1048,48 @@ def meta(renderer, args) -> dict[str, Any]:
         "warmup": not args.no_warmup,
         "cap_s": args.cap,
         "image": args.size,
-        "bar": {"depth_p99": BAR_DEPTH_P99, "coverage": BAR_COVERAGE},
+        "bar": {"depth_p99": BAR_DEPTH_P99, "coverage": BAR_COVERAGE, "gross_pixels": BAR_GROSS,
+                "gross_depth": GROSS_DEPTH},
+        "families": [
+            {"name": f.name, "method": f.method, "knob": f.knob, "requires": f.requires,
+             "settings": [s.label for s in f.settings(section)],
+             "flicker": [s.label for s in f.settings("smoke" if args.smoke else "flicker")],
+             "film": [s.label for s in f.settings("film")]}
+            for f in families()
+        ],
+        "families_left_out": [{"name": f.name, "requires": f.requires}
+                              for f in FAMILIES if not f.available()],
+        "flicker": None,
+        "film": None,
     }
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, h = (int(x) for x in text.lower().split("x"))
+    return w, h
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, required=True, help="folder for report.{json,md} and PNGs")
     ap.add_argument("--smoke", action="store_true",
-                    help="48x27 images, one run, a subset of settings and cases (< 2 minutes)")
+                    help="48x27 images, one run, 2 settings per family, a subset of cases, "
+                    "4-frame animations at 48x27 and the film section at 96x54 (< 2 minutes)")
     ap.add_argument("--size", default=None, help="WxH of the images (default 160x90; smoke 48x27)")
-    ap.add_argument("--repeat", type=int, default=None, help="timed runs per setting (default 3)")
-    ap.add_argument("--no-warmup", action="store_true", help="time the first run (smoke default)")
+    ap.add_argument("--repeat", type=int, default=None,
+                    help="timed runs per setting, every setting alike (default 3; smoke 1)")
+    ap.add_argument("--no-warmup", action="store_true",
+                    help="no untimed warm-up run (smoke default; times then include PoCL's JIT)")
     ap.add_argument("--cap", type=float, default=None,
                     help="stop a line of settings once a run would take longer (s; default 8)")
     ap.add_argument("--scenes", default=None, help="comma-separated case names (default: all)")
+    ap.add_argument("--no-sweep", action="store_true", help="leave out the suite's sweep")
+    ap.add_argument("--flicker", action=argparse.BooleanOptionalAction, default=True,
+                    help="the animated cases' flicker table (default: on)")
+    ap.add_argument("--film", action=argparse.BooleanOptionalAction, default=True,
+                    help="the headline cases at --film-size (default: on; a few minutes)")
+    ap.add_argument("--film-size", default=None,
+                    help="WxH of the film section (default 1280x720; smoke 96x54)")
     ap.add_argument("--device", default=None, help="OpenCL device (default: PoCL)")
     args = ap.parse_args(argv)
     if args.smoke:
@@ -660,16 +1097,19 @@ def main(argv: list[str] | None = None) -> int:
         args.repeat = args.repeat or 1
         args.no_warmup = True
         args.cap = args.cap or 30.0  # first runs include the JIT: no cap on a few settings
+        args.film_size = args.film_size or "x".join(map(str, SMOKE_FILM))
     args.size = args.size or "160x90"
     args.repeat = args.repeat or 3
     args.cap = args.cap or 8.0
-    size = tuple(int(x) for x in args.size.split("x"))
+    size = _size(args.size)
 
     from isomarch.server.render.engine import Renderer
 
     suite = load_suite()
-    cases = suite.cases(size)
-    if args.scenes:
+    args.film_size = args.film_size or "x".join(map(str, suite.FILM_SIZE))
+    film_size = _size(args.film_size)
+    cases = [] if args.no_sweep else suite.cases(size)
+    if args.scenes and not args.no_sweep:
         want = args.scenes.split(",")
         unknown = set(want) - {c.name for c in cases}
         if unknown:
@@ -677,6 +1117,10 @@ def main(argv: list[str] | None = None) -> int:
         cases = [c for c in cases if c.name in want]
     elif args.smoke:
         cases = [c for c in cases if c.name in suite.SMOKE]
+    anims = []
+    if args.flicker:
+        anims = (suite.animated_cases(size, frames=4) if args.smoke
+                 else suite.animated_cases())
     args.out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
 
@@ -684,8 +1128,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{time.perf_counter() - t_start:6.0f}s] {msg}", flush=True)
 
     renderer = Renderer(device=args.device)
-    report: dict[str, Any] = {"meta": meta(renderer, args), "cases": []}
-    log(f"device: {renderer.device_name}; {len(cases)} cases at {args.size}")
+    report: dict[str, Any] = {"meta": meta(renderer, args), "cases": [], "flicker": [],
+                              "film": []}
+    m = report["meta"]
+    log(f"device: {renderer.device_name}; {len(cases)} cases at {args.size}; families: "
+        + ", ".join(f["name"] for f in m["families"])
+        + ("; left out (not in the scene model): "
+           + ", ".join(f["name"] for f in m["families_left_out"])
+           if m["families_left_out"] else ""))
     for case in cases:
         result = run_case(renderer, case, size, args, log)
         result["bound"] = asdict(case.bound)
@@ -694,9 +1144,18 @@ def main(argv: list[str] | None = None) -> int:
         s = result["summary"]
         log(f"  -> fastest meeting the bar: {s['best']} ({_t(s['best_s'])}s); march: "
             f"{s['march_best']} ({_t(s['march_best_s'])}s); speedup {_t(s['speedup'])}")
-    report["meta"]["elapsed_s"] = time.perf_counter() - t_start
-    report["meta"]["git_end"] = _git()
-    report["meta"]["load_average_end"] = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    if anims:
+        a0 = anims[0].frames[0]["camera"]
+        m["flicker"] = {"frames": len(anims[0].frames), "size": f"{a0['width']}x{a0['height']}"}
+        for anim in anims:
+            report["flicker"].append(run_flicker(renderer, anim, args, log))
+    if args.film:
+        m["film"] = {"size": args.film_size}
+        for case in suite.film_cases(film_size):
+            report["film"].append(run_film(renderer, case, film_size, args, log))
+    m["elapsed_s"] = time.perf_counter() - t_start
+    m["git_end"] = _git()
+    m["load_average_end"] = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
     write_markdown(report, args.out / "report.md")
     log(f"wrote {args.out}/report.json, report.md and {len(cases)} PNGs")

@@ -517,6 +517,92 @@ def cases(size: tuple[int, int] = DEFAULT_SIZE) -> list[Case]:
     return out
 
 
+# ---------------------------------------------------------------------------------------------
+# Headline cases at film size, and animated cases (not part of `cases()` nor of the export)
+# ---------------------------------------------------------------------------------------------
+
+#: The image size of the report's film section.
+FILM_SIZE = (1280, 720)
+#: FIELD.md section 7's minimal document (without its camera's size).
+MINIMAL = {
+    "mesh": {"vertices": [[-0.4, 0.0, 0.0], [0.4, 0.0, 0.0]], "radius": 0.7, "strength": 1.0},
+    "field": {"falloff": "soft", "threshold": 0.3,
+              "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2}},
+    "camera": {"position": [0.0, 0.0, 4.0], "look_at": [0.0, 0.0, 0.0], "fov_y_deg": 40},
+}
+
+
+def minimal(size: tuple[int, int] = DEFAULT_SIZE, noise: bool = True) -> dict:
+    """FIELD.md's minimal document with a camera of `size` pixels, with or without its noise."""
+    doc = copy.deepcopy(MINIMAL)
+    if not noise:
+        del doc["field"]["noise"]
+    doc["camera"].update(width=int(size[0]), height=int(size[1]))
+    return doc
+
+
+def film_cases(size: tuple[int, int] = FILM_SIZE) -> list[Case]:
+    """The report's headline cases, rendered at film size: the minimal document's two balls
+    without and with its noise, smooth_blobs and the 1,000-vertex cloud."""
+    named = by_name(size)
+    return [
+        Case("minimal_two_balls", "film", "FIELD.md's minimal document without its noise: "
+             "two soft balls of radius 0.7 merged at a waist", minimal(size, noise=False)),
+        named["smooth_blobs"],
+        named["cloud_1k"],
+        Case("minimal_noise", "film", "FIELD.md's minimal document as it is: the two balls "
+             "with 2 octaves of noise of amplitude 0.2 from frequency 3", minimal(size)),
+    ]
+
+
+@dataclass(frozen=True)
+class Animation:
+    """A short sequence of scene documents (one per frame) for the report's flicker table.
+    Depth errors are relative to the first frame's size (the support diagonal)."""
+
+    name: str
+    about: str
+    frames: tuple[dict, ...]
+
+    def scene_size(self) -> float:
+        return support_diagonal(self.frames[0])
+
+
+#: The animated cases' frame count and image size.
+ANIMATION_FRAMES = 8
+ANIMATION_SIZE = DEFAULT_SIZE
+#: Per-frame drift of the two balls' vertices, world units: about 1/7 of a cell of the default
+#: grid (resolution 160: cells of 0.0093 on this scene).
+BALL_DRIFT = 0.0013
+#: Per-frame move of the noise offset, in noise coordinates (f p + offset; f = 3, so 0.0067
+#: world units at the first octave).
+NOISE_OFFSET_STEP = (0.02, 0.01, 0.0)
+
+
+def animated_cases(size: tuple[int, int] = ANIMATION_SIZE,
+                   frames: int = ANIMATION_FRAMES) -> list[Animation]:
+    """Two animations of the minimal document: its balls drifting by a small fraction of a
+    cell per frame (no noise), and its noise offset moving (vertices fixed)."""
+    drift = []
+    for k in range(frames):
+        doc = minimal(size, noise=False)
+        d = BALL_DRIFT * k
+        doc["mesh"]["vertices"] = [[-0.4 + d, 0.5 * d, 0.0], [0.4 - 0.5 * d, 0.0, 0.7 * d]]
+        drift.append(doc)
+    moving_noise = []
+    for k in range(frames):
+        doc = minimal(size)
+        doc["field"]["noise"]["offset"] = [c * k for c in NOISE_OFFSET_STEP]
+        moving_noise.append(doc)
+    return [
+        Animation("anim_balls_drift", "the minimal document's two balls (no noise) drifting "
+                  f"by (d, d/2, 0) and (-d/2, 0, 0.7 d) per frame, d = {BALL_DRIFT:g} (about 1/7 "
+                  "of a default grid cell)", tuple(drift)),
+        Animation("anim_noise_offset", "the minimal document with its noise offset moving by "
+                  f"{list(NOISE_OFFSET_STEP)} per frame (noise coordinates)", tuple(moving_noise)),
+    ]
+
+
 def _slab_top(pos: np.ndarray, radius: float, threshold: float) -> float:
     """Height of the slab's surface above the middle of the lattice (soft falloff)."""
     ys = np.linspace(0, radius, 4001)

@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from isomarch.server.render.scene import Scene
 
@@ -53,3 +54,56 @@ def test_json_export_matches_the_generator():
     assert set(exported) == set(want)
     for name, doc in want.items():
         assert exported[name] == json.loads(json.dumps(doc)), name
+
+
+def test_minimal_document_is_field_md_section_7():
+    doc = suite.minimal((640, 480))
+    assert doc == {
+        "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
+        "field": {"falloff": "soft", "threshold": 0.3,
+                  "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2}},
+        "camera": {"position": [0, 0, 4], "look_at": [0, 0, 0], "fov_y_deg": 40,
+                   "width": 640, "height": 480},
+    }
+    assert "noise" not in suite.minimal(noise=False)["field"]
+    assert "noise" in suite.MINIMAL["field"]  # building one without noise left the constant
+
+
+def test_film_cases_are_valid_scenes_at_film_size():
+    film = suite.film_cases()
+    names = [c.name for c in film]
+    assert len(names) == len(set(names)) and not set(names) & set(suite.NOT_EXPORTED)
+    assert {"smooth_blobs", "cloud_1k"} <= set(names)
+    for c in film:
+        scene = Scene.model_validate(c.doc)
+        assert (scene.camera.width, scene.camera.height) == suite.FILM_SIZE
+        assert c.scene_size() > 0
+    noisy = {c.name: c.doc["field"].get("noise") is not None for c in film}
+    assert noisy["minimal_noise"] and not noisy["minimal_two_balls"]
+
+
+def test_animated_cases_move_a_little_per_frame():
+    anims = {a.name: a for a in suite.animated_cases()}
+    assert set(anims) == {"anim_balls_drift", "anim_noise_offset"}
+    for a in anims.values():
+        assert len(a.frames) == suite.ANIMATION_FRAMES
+        for doc in a.frames:
+            scene = Scene.model_validate(doc)
+            assert (scene.camera.width, scene.camera.height) == suite.ANIMATION_SIZE
+        assert a.scene_size() > 0
+    # the balls drift by a small fraction of a default grid cell per frame, nothing else changes
+    drift = anims["anim_balls_drift"].frames
+    cell = 2.2 / 160  # the support box's longest side over the default resolution, an upper bound
+    for f0, f1 in zip(drift, drift[1:]):
+        step = np.abs(np.subtract(f1["mesh"]["vertices"], f0["mesh"]["vertices"])).max()
+        assert 0 < step < 0.25 * cell
+        assert {k: v for k, v in f0.items() if k != "mesh"} == {
+            k: v for k, v in f1.items() if k != "mesh"}
+        assert "noise" not in f0["field"]
+    # the noise offset moves, the vertices stay
+    moving = anims["anim_noise_offset"].frames
+    offsets = [tuple(d["field"]["noise"]["offset"]) for d in moving]
+    assert len(set(offsets)) == len(offsets)
+    assert all(d["mesh"] == moving[0]["mesh"] for d in moving)
+    shorter = suite.animated_cases((48, 27), frames=3)
+    assert all(len(a.frames) == 3 and a.frames[0]["camera"]["width"] == 48 for a in shorter)
