@@ -43,9 +43,9 @@ Two more sections:
   it at 96x54.
 
 Images of the sweep are small, so the grid's preparation (a cost per frame, not per pixel)
-weighs more than it would at film sizes; the summary therefore also gives the grid-vs-march
-ratio extrapolated to 1280x720 (``fixed + render_s * pixels``; an estimate, labelled as such)
-beside the film section's measured one.
+weighs more than it would at film sizes; the summary therefore also gives each family's ratio
+to march extrapolated to 1280x720 (``fixed + render_s * pixels``; an estimate, labelled as such);
+the film section measures the headline cases there.
 
 Writes into ``--out``: ``report.json`` (every figure, device, library versions, date, git
 state), ``report.md`` (the tables) and ``<case>.png`` (one work-precision plot per case).
@@ -522,6 +522,8 @@ def summarize(case: dict[str, Any]) -> None:
             "best_s": fb and fb["time"]["total_s"],
             "vs_march": (mbest["time"]["total_s"] / fb["time"]["total_s"]) if fb and mbest
             else None,
+            "vs_march_film": (film_time(mbest["time"], pixels) / film_time(fb["time"], pixels))
+            if fb and mbest else None,
             "closest": None if fb or close is None else _brief(close),
         }
     finest = max((r for r in march if r.get("time")), key=lambda r: r["render"]["march"]["steps"],
@@ -786,8 +788,9 @@ def _x(x: float | None) -> str:
 def _summary_lines(report: dict[str, Any]) -> list[str]:
     lines = [
         "| case | px | family | meet the bar | fastest meeting the bar (or closest) | s "
-        "| coverage % | depth p99 | gross px | vs fastest march meeting it |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| coverage % | depth p99 | gross px | vs fastest march meeting it "
+        "| same at 1280x720 (est.) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in report["cases"]:
         for fam, f in c["summary"]["families"].items():
@@ -804,7 +807,8 @@ def _summary_lines(report: dict[str, Any]) -> list[str]:
                 f"| {c['name']} | {c['width']}x{c['height']} | {fam} | "
                 f"{f['meeting']}/{f['settings']} | {name} | {_t(b and b['s'])} | "
                 f"{_pct(b and b['coverage'])} | {_g(b and b['depth_p99'])} | "
-                f"{b['gross_pixels'] if b else '-'} | {_x(f['vs_march'])} |"
+                f"{b['gross_pixels'] if b else '-'} | {_x(f['vs_march'])} | "
+                f"{_x(f['vs_march_film'])} |"
             )
     return lines
 
@@ -906,26 +910,13 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
         "Per case and family: how many of its settings meet the bar, the fastest that does (in "
         "bold where it is the fastest of all) with its errors, or where none does the closest "
         "one (fewest gross pixels, then coverage) with its errors; 'vs fastest march' is the "
-        "fastest march setting meeting the bar divided by this one.",
+        "fastest march setting meeting the bar divided by this one, and the same extrapolated "
+        "to 1280x720 (per-frame part + render_s per pixel; an estimate: the film section "
+        "measures the headline cases there).",
         "",
         *_summary_lines(report),
         "",
-        "Grid against march at the cases' size, and extrapolated to 1280x720 (per-frame part + "
-        "render_s per pixel; an estimate, see the film section for measured times):",
-        "",
-        "| case | px | fastest grid meeting the bar | s | fastest march meeting it | s "
-        "| grid vs march | at 1280x720 (est.) |",
-        "|---|---|---|---|---|---|---|---|",
     ]
-    for c in report["cases"]:
-        s = c["summary"]
-        march = s["march_best"] or (
-            f"none up to {s.get('march_finest', '-')}" if s.get("march_finest") else "none")
-        lines.append(
-            f"| {c['name']} | {c['width']}x{c['height']} | {s['grid_best'] or 'none'} | "
-            f"{_t(s['grid_best_s'])} | {march} | {_t(s['march_best_s'])} | "
-            f"{_x(s['grid_speedup'])} | {_x(s['grid_speedup_film'])} |"
-        )
     if report.get("flicker"):
         fm = m["flicker"]
         lines += [

@@ -205,3 +205,4 @@ def _check_summary(case: dict, bar: dict) -> None:
         assert by_label[f["best"]]["family"] == fam, (name, fam)
         if s["march_best"]:
             assert f["vs_march"] == pytest.approx(s["march_best_s"] / f["best_s"], rel=1e-12)
+            assert f["vs_march_film"] > 0, (name, fam)
