@@ -44,7 +44,8 @@ inline float im_lipschitz(const im_field_t *fld, int bin, im_ray_t r, float t0, 
 #endif
     }
 #if IM_NOISE
-    lam = lam * fld->noise_lip.x + dmax * fld->noise_lip.y;
+    float3 ad = fabs(r.d);
+    lam = lam * fld->noise_lip.x + dmax * fld->noise_lip.y * (ad.x + ad.y + ad.z);
 #endif
     return lam * 1.0001f;
 }

@@ -18,7 +18,7 @@ typedef struct {
     float noise_amp;                  /* a */
     float noise_gain;                 /* g */
     int noise_octaves;                /* O */
-    float2 noise_lip;                 /* x: max |1 + a fbm|, y: its slope along a unit ray */
+    float2 noise_lip;                 /* x: max |1 + a fbm|, y: its slope along an axis (times |d|_1 along d) */
 #endif
 } im_field_t;
 

@@ -186,8 +186,9 @@ class Renderer:
                 # lattice coordinates of the local origin, reduced by perlin's period in float64
                 offs[o, :3] = np.mod(scale * prep.origin + np.asarray(nz.offset), 256.0)
                 offs[o, 3] = scale
-            # the slope bound of the reference: PERLIN_SLOPE_BOUND per axis, |d|_1 <= sqrt(3)
-            slope = nz.amplitude * PERLIN_SLOPE_BOUND * math.sqrt(3.0) * sum(
+            # the reference's slope bound of the noise factor along an axis (PERLIN_SLOPE_BOUND
+            # per octave); along a direction d it is that times |d|_1
+            slope = nz.amplitude * PERLIN_SLOPE_BOUND * sum(
                 nz.gain**o * nz.frequency * nz.lacunarity**o for o in range(nz.octaves)
             )
             args += [

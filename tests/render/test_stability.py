@@ -1,12 +1,13 @@
 """The stiff and extreme cases of the scene suite (bench/scenes/suite.py) against the reference.
 
-Each case is rendered with the default settings of both methods at 64x36 and held to its
-``Bound`` (the suite's DEFAULT_BOUND unless the case says why not): coverage disagreement,
-depth error p99 relative to the case's size, normal error p99, and wrong roots (pixels both hit
-whose depth is off by more than 1e-2 of the size; a p99 bound alone would let 1% of the pixels
-be wrong by any amount), and every hit must lie on the surface: its distance estimate |F - T| /
-|grad F| (float64, at the hit rebuilt from the T channel) below 1e-3 of the size, which needs no
-reference at all. No channel may hold a NaN or an Inf. A translated or scaled copy is held
+Each case is rendered with the default settings of every method (grid, grid in its no-miss
+mode, march, segment) at 64x36 and held to its ``Bound`` (the suite's DEFAULT_BOUND unless the
+case says why not): coverage disagreement, depth error p99 relative to the case's size, normal
+error p99; and to no gross pixel at all (FIELD.md section 8: a coverage disagreement, or a hit
+off by more than 1e-3 of the size; a p99 bound alone would let 1% of the pixels be wrong by any
+amount), with the largest depth error under DEPTH_MAX. Every hit must lie on the surface: its
+distance estimate |F - T| / |grad F| (float64, at the hit rebuilt from the T channel) below 1e-3
+of the size, which needs no reference at all. No channel may hold a NaN or an Inf. A translated or scaled copy is held
 to the same bound as the case it copies, and its errors to twice that case's (plus one pixel of
 coverage and 1e-6 of the size in depth: the rounding of float32 coordinates in a local frame).
 
@@ -30,10 +31,16 @@ from .helpers import compare
 
 SIZE = (64, 36)
 SUITE_PATH = Path(__file__).resolve().parents[2] / "bench" / "scenes" / "suite.py"
-#: depth errors beyond this fraction of the size are wrong roots, not inaccurate ones
-WRONG_ROOT = 1e-2
-#: the share of the pixels allowed to be wrong roots
-WRONG_ROOT_SHARE = 0.002
+#: the largest depth error allowed on any pixel, relative to the size: 3x the worst measured
+#: (1.7e-4, stiff_threshold_high with segment tracing; the others measure <= 5e-5)
+DEPTH_MAX = 5e-4
+#: the methods, as render settings
+METHODS = {
+    "grid": {"method": "grid"},
+    "no_miss": {"method": "grid", "grid": {"no_miss": True}},
+    "march": {"method": "march"},
+    "segment": {"method": "segment"},
+}
 #: a hit whose distance to the surface, |F - T| / |grad F|, is over this fraction of the size
 #: is not on the surface at all (ten times the depth bound; none is allowed)
 OFF_SURFACE = 1e-3
@@ -70,15 +77,12 @@ def _reference(name: str):
 def _measure(renderer, name: str, method: str):
     case = ALL[name]
     scene = Scene.model_validate(
-        {**case.doc, "render": {"method": method, "channels": ["N", "P", "T", "cost"]}}
+        {**case.doc, "render": {**METHODS[method], "channels": ["N", "P", "T", "cost"]}}
     )
     frame = renderer.render(scene)
     ref = _reference(name)
     c = compare(frame, ref, case.scene_size())
     a = frame.channels["A"] > 0.5
-    both = a & ref.hit
-    dz = np.abs(frame.channels["Z"][both].astype(np.float64) - ref.depth[both])
-    wrong = float(np.sum(dz > WRONG_ROOT * case.scene_size()) / a.size)
     nonfinite = sorted(k for k, v in frame.channels.items() if not np.all(np.isfinite(v)))
     # the hit points in float64 from the ray distance (P is float32 world: useless at 1e7)
     d = scene.camera.ray_directions()[a]
@@ -88,13 +92,13 @@ def _measure(renderer, name: str, method: str):
             field_gradient(p, scene), axis=1
         )
     off = int(np.sum(~(dist <= OFF_SURFACE * case.scene_size())))
-    return c, wrong, nonfinite, float(ref.hit.mean()), off
+    return c, nonfinite, float(ref.hit.mean()), off
 
 
 def _params():
     out = []
     for name in CASES:
-        for method in ("grid", "march"):
+        for method in METHODS:
             marks = []
             if (name, method) in KNOWN:
                 marks.append(pytest.mark.xfail(strict=True, reason=KNOWN[(name, method)]))
@@ -106,32 +110,35 @@ def _params():
 def test_case_within_its_bound(pocl, name, method):
     case = CASES[name]
     bound = case.bound
-    c, wrong, nonfinite, hit, off = _measure(pocl, name, method)
+    c, nonfinite, hit, off = _measure(pocl, name, method)
     assert hit > 0.01, "the case must show a surface at this image size"
     assert not nonfinite, f"NaN or Inf in {nonfinite}"
     assert off == 0, f"{off} hits off the surface by more than {OFF_SURFACE:g} of the size"
+    assert c.gross == 0, c  # measured: 0 on every case and method
+    assert c.depth_max <= DEPTH_MAX, c
     assert c.coverage_disagree <= bound.coverage, c
     assert c.depth_p99 <= bound.depth_p99, c
     assert c.normal_p99_deg is not None and c.normal_p99_deg <= bound.normal_p99_deg, c
-    assert wrong <= WRONG_ROOT_SHARE, (f"{100 * wrong:.2f}% of the pixels hit a wrong root", c)
 
 
 COPIES = [(n, c.base) for n, c in CASES.items() if c.base is not None]
 
 
 @pytest.mark.parametrize("name, base", COPIES, ids=[n for n, _ in COPIES])
-@pytest.mark.parametrize("method", ["grid", "march"])
+@pytest.mark.parametrize("method", list(METHODS))
 def test_copy_errors_within_twice_the_originals(pocl, name, base, method):
     """A translated or scaled copy: the same bound as the original (test above, and here for a
     base outside the stiff and extreme groups), and errors within twice the original's."""
     assert ALL[name].bound == ALL[base].bound
-    c, wrong, nonfinite, _, off = _measure(pocl, name, method)
-    b, b_wrong, b_nonfinite, _, b_off = _measure(pocl, base, method)
+    c, nonfinite, _, off = _measure(pocl, name, method)
+    b, b_nonfinite, _, b_off = _measure(pocl, base, method)
     assert not nonfinite and not b_nonfinite
     one_pixel = 1.0 / (SIZE[0] * SIZE[1])
     assert c.coverage_disagree <= 2 * b.coverage_disagree + one_pixel, (c, b)
     assert c.depth_p99 <= 2 * b.depth_p99 + 1e-6, (c, b)
-    assert c.depth_max <= 2 * b.depth_max + 1e-6, (c, b)
+    # the root polish stops at 1e-3 of a cell, ~4e-6 of the size at 160 cells: the largest
+    # error of one pixel moves within that whatever the float32 rounding of the copy
+    assert c.depth_max <= 2 * b.depth_max + 5e-6, (c, b)
     assert c.normal_p99_deg <= 2 * b.normal_p99_deg + 1e-3, (c, b)
-    assert wrong <= 2 * b_wrong + one_pixel
+    assert c.gross <= 2 * b.gross
     assert off <= 2 * b_off
