@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 from isomarch.server.render.engine import RenderCancelled
@@ -20,14 +22,32 @@ def small(doc: dict, w: int = 96, h: int = 72) -> dict:
     return {**doc, "camera": {**doc["camera"], "width": w, "height": h}}
 
 
-@pytest.mark.parametrize("method", ["grid", "march"])
+#: render settings of each method the tests hold to the reference
+METHODS = {
+    "grid": {"method": "grid"},
+    "no_miss": {"method": "grid", "grid": {"no_miss": True}},
+    "march": {"method": "march"},
+    "segment": {"method": "segment"},
+}
+
+# Tolerances: 3-5x what the renderer measures on these scenes (PoCL; figures of every method),
+# so a real regression fails them; test_tolerances_fail_on_degraded_settings shows they can.
+#: depth error p99, relative to the size: measured <= 2.9e-6
+DEPTH_P99 = 1e-5
+#: largest depth error: measured <= 1.14e-5 (wyvill + noise, grid)
+DEPTH_MAX = 5e-5
+#: normal error p99, degrees: measured <= 0.024
+NORMAL_P99 = 0.1
+
+
+@pytest.mark.parametrize("method", list(METHODS))
 def test_minimal_document_matches_reference(renderer, method):
-    scene = make(small(MINIMAL, 200, 150), method=method)
+    scene = make(small(MINIMAL, 200, 150), **METHODS[method])
     frame = renderer.render(scene)
     ref = render_reference(scene)
     c = compare(frame, ref, scene_size(scene))
-    assert c.coverage_disagree <= 0.005  # the issue's 99.5% agreement
-    assert c.depth_p99 < 1e-4
+    assert c.gross == 0, c  # measured 0 with every method
+    assert c.depth_p99 < DEPTH_P99 and c.depth_max < DEPTH_MAX, c  # measured 1.8e-6, 9.7e-6
     for name, arr in frame.channels.items():
         assert arr.shape == (150, 200) and arr.dtype == np.float32, name
         assert np.all(np.isfinite(arr)), name
@@ -65,20 +85,56 @@ def falloff_doc(falloff: str, noise: bool) -> dict:
     return doc
 
 
-@pytest.mark.parametrize("falloff", list(FALLOFFS))
-@pytest.mark.parametrize("noise", [False, True])
-@pytest.mark.parametrize("method", ["grid", "march"])
-def test_each_falloff_and_noise(pocl, falloff, noise, method):
-    scene = make(falloff_doc(falloff, noise), method=method)
-    frame = pocl.render(scene)
-    ref = render_reference(scene)
-    c = compare(frame, ref, scene_size(scene))
+def _falloff_errors(renderer, falloff: str, noise: bool, render: dict):
+    scene = make(falloff_doc(falloff, noise), **render)
+    frame = renderer.render(scene)
+    ref = _falloff_reference(falloff, noise)
     assert ref.hit.mean() > 0.05, "the test scene must show a surface"
-    assert c.coverage_disagree <= 0.01, c
-    assert c.depth_p99 < 2e-4, c
-    assert c.normal_p99_deg is not None and c.normal_p99_deg < 2.0, c
     for arr in frame.channels.values():
         assert np.all(np.isfinite(arr))
+    return compare(frame, ref, scene_size(scene))
+
+
+@functools.cache
+def _falloff_reference(falloff: str, noise: bool):
+    return render_reference(make(falloff_doc(falloff, noise)))
+
+
+@pytest.mark.parametrize("falloff", list(FALLOFFS))
+@pytest.mark.parametrize("noise", [False, True])
+@pytest.mark.parametrize("method", list(METHODS))
+def test_each_falloff_and_noise(pocl, falloff, noise, method):
+    c = _falloff_errors(pocl, falloff, noise, METHODS[method])
+    # The default grid misses two grazing rays of soft + noise, whose chords through F > T
+    # (0.005 and 0.008 long, F - T < 6e-5) are shorter than a cell (0.011): a sub-cell feature,
+    # what the no-miss mode is for. Every other method and case measures 0.
+    assert c.gross <= (2 if method == "grid" else 0), c
+    assert c.depth_p99 < DEPTH_P99, c
+    assert c.depth_max < DEPTH_MAX, c
+    assert c.normal_p99_deg is not None and c.normal_p99_deg < NORMAL_P99, c
+
+
+@pytest.mark.parametrize(
+    "render, fails",
+    [
+        # without the true-field polish the interpolant's root is off by 4.5e-5 .. 3.2e-4
+        ({"method": "grid", "refine_iters": 0}, "depth_p99"),
+        # 8 cells along the box: every case loses pixels (measured 1 .. 42 gross)
+        ({"method": "grid", "grid": {"resolution": 8}}, "gross"),
+        # 16 march steps across the box step over rims (measured 2 .. 26 gross)
+        ({"method": "march", "march": {"steps": 16}}, "gross"),
+    ],
+    ids=["refine-off", "coarse-grid", "coarse-march"],
+)
+def test_tolerances_fail_on_degraded_settings(pocl, render, fails):
+    """The tolerances above can fail: each degraded setting breaks its bound on every case."""
+    for falloff in FALLOFFS:
+        for noise in (False, True):
+            c = _falloff_errors(pocl, falloff, noise, render)
+            if fails == "gross":
+                assert c.gross > 0, (falloff, noise, c)
+            else:
+                assert c.depth_p99 >= DEPTH_P99, (falloff, noise, c)
 
 
 def one_sphere(center=(0.0, 0.0, 0.0), w=64, h=48, **cam) -> dict:
