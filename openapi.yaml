@@ -13,79 +13,30 @@ paths:
     post:
       tags:
       - render
-      summary: Render one frame of a scene to an OpenEXR file
+      summary: Render one frame of a scene to an OpenEXR file (or a PNG preview of it)
       operationId: renderFrame
-      requestBody:
-        description: The scene document (application/json), or a multipart body with the scene document
-          in part 'scene' and an OBJ or PLY file in part 'mesh' whose vertices replace mesh.vertices (faces
-          are ignored).
-        content:
-          application/json:
-            schema:
-              $ref: '#/components/schemas/Scene'
-            examples:
-              minimal:
-                summary: FIELD.md's minimal document, small
-                value:
-                  mesh:
-                    vertices:
-                    - - -0.4
-                      - 0
-                      - 0
-                    - - 0.4
-                      - 0
-                      - 0
-                    radius: 0.7
-                    strength: 1.0
-                  field:
-                    falloff: soft
-                    threshold: 0.3
-                    noise:
-                      amplitude: 0.2
-                      frequency: 3.0
-                      octaves: 2
-                  camera:
-                    position:
-                    - 0
-                    - 0
-                    - 4
-                    look_at:
-                    - 0
-                    - 0
-                    - 0
-                    fov_y_deg: 40
-                    width: 32
-                    height: 24
-                  render:
-                    grid:
-                      resolution: 24
-                    channels:
-                    - N
-          multipart/form-data:
-            schema:
-              properties:
-                scene:
-                  $ref: '#/components/schemas/Scene'
-                mesh:
-                  type: string
-                  format: binary
-                  description: OBJ ('v x y z' lines) or PLY (ascii or binary) file
-              type: object
-              required:
-              - scene
-            encoding:
-              scene:
-                contentType: application/json
-              mesh:
-                contentType: application/octet-stream
-        required: true
+      security:
+      - bearerAuth: []
       responses:
         '200':
-          description: 'The frame: an OpenEXR file (scanline, float32 channels R, G, B, A, Z and those
-            asked for in render.channels). Render statistics are in the headers.'
+          description: 'The frame, as the Accept header asks. image/x-exr (the default, also for no Accept
+            or */*): an OpenEXR file (scanline; R, G, B, A as half, Z and the channels asked for in render.channels
+            as float32; header attributes software, chromaticities (Rec.709, D65) and colorInteropID lin_rec709_scene).
+            image/png: a preview of the beauty, 8-bit sRGB RGB without alpha: the premultiplied R, G,
+            B composited over black, each value clamped to [0, 1] and put through the sRGB transfer function;
+            query parameter size makes it a thumbnail. Render statistics are in the headers.'
+          content:
+            image/x-exr:
+              schema:
+                type: string
+                format: binary
+            image/png:
+              schema:
+                type: string
+                format: binary
           headers:
             ETag:
-              description: content hash of the EXR file
+              description: content hash of the file (EXR or PNG)
               schema:
                 type: string
             X-Isomarch-Stats:
@@ -97,7 +48,7 @@ paths:
               schema:
                 type: number
             X-Isomarch-Encode-Seconds:
-              description: time spent writing the EXR file
+              description: time spent writing the file (EXR or PNG)
               schema:
                 type: number
             X-Isomarch-Device:
@@ -136,11 +87,6 @@ paths:
               description: the -D defines of the kernel variant used
               schema:
                 type: string
-          content:
-            image/x-exr:
-              schema:
-                type: string
-                format: binary
         '400':
           description: The body cannot be read (bad Content-Length, broken multipart).
           content:
@@ -184,6 +130,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Error'
+        '406':
+          description: 'The Accept header allows neither image/x-exr nor image/png (field: Accept).'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
         '503':
           description: Every device is busy and the queue is full (or the wait passed queue_timeout_s).
             Retry after the number of seconds in Retry-After. A full queue is answered as soon as the
@@ -205,8 +157,89 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Error'
-      security:
-      - bearerAuth: []
+      requestBody:
+        required: true
+        description: 'The scene document (application/json), or a multipart body with the scene document
+          in part ''scene'' and an OBJ, PLY, NPY or NPZ file in part ''mesh'' whose points replace mesh.vertices
+          (faces are ignored). Per-point radius and strength are read from PLY vertex properties (radius:
+          ''radius'', ''pscale'' or ''scale''; strength: ''strength'' or ''density''; first present wins,
+          case-insensitive), from NPY columns ((N, 3) positions, (N, 4) + radius, (N, 5) + radius and
+          strength) and from NPZ arrays (''P'' or ''positions'' (N, 3), ''radius'' or ''pscale'' (N,),
+          ''strength'' (N,)); OBJ gives positions only. A file''s per-point values replace the document''s
+          single number for that attribute; a file attribute and a per-vertex list in the document for
+          the same attribute is a 422 naming both; without the attribute in the file the document''s value
+          applies.'
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/Scene'
+            examples:
+              minimal:
+                summary: FIELD.md's minimal document, small
+                value:
+                  mesh:
+                    vertices:
+                    - - -0.4
+                      - 0
+                      - 0
+                    - - 0.4
+                      - 0
+                      - 0
+                    radius: 0.7
+                    strength: 1.0
+                  field:
+                    falloff: soft
+                    threshold: 0.3
+                    noise:
+                      amplitude: 0.2
+                      frequency: 3.0
+                      octaves: 2
+                  camera:
+                    position:
+                    - 0
+                    - 0
+                    - 4
+                    look_at:
+                    - 0
+                    - 0
+                    - 0
+                    fov_y_deg: 40
+                    width: 32
+                    height: 24
+                  render:
+                    grid:
+                      resolution: 24
+                    channels:
+                    - N
+          multipart/form-data:
+            schema:
+              type: object
+              required:
+              - scene
+              properties:
+                scene:
+                  $ref: '#/components/schemas/Scene'
+                mesh:
+                  type: string
+                  format: binary
+                  description: OBJ ('v x y z' lines), PLY (ascii or binary), NPY or NPZ file (told apart
+                    by content, never by file name)
+            encoding:
+              scene:
+                contentType: application/json
+              mesh:
+                contentType: application/octet-stream
+      parameters:
+      - name: size
+        in: query
+        required: false
+        description: 'With Accept: image/png, the preview''s longest side in pixels: the frame is shrunk
+          to it (aspect ratio kept, the other side rounded, each preview pixel the area average of the
+          frame''s linear pixels), never enlarged. Ignored for EXR.'
+        schema:
+          type: integer
+          minimum: 1
+          maximum: 4096
   /v1/render/check:
     post:
       tags:
@@ -214,9 +247,16 @@ paths:
       summary: Validate a scene and report what rendering it would cost, without rendering
       operationId: checkRender
       requestBody:
-        description: The scene document (application/json), or a multipart body with the scene document
-          in part 'scene' and an OBJ or PLY file in part 'mesh' whose vertices replace mesh.vertices (faces
-          are ignored).
+        description: 'The scene document (application/json), or a multipart body with the scene document
+          in part ''scene'' and an OBJ, PLY, NPY or NPZ file in part ''mesh'' whose points replace mesh.vertices
+          (faces are ignored). Per-point radius and strength are read from PLY vertex properties (radius:
+          ''radius'', ''pscale'' or ''scale''; strength: ''strength'' or ''density''; first present wins,
+          case-insensitive), from NPY columns ((N, 3) positions, (N, 4) + radius, (N, 5) + radius and
+          strength) and from NPZ arrays (''P'' or ''positions'' (N, 3), ''radius'' or ''pscale'' (N,),
+          ''strength'' (N,)); OBJ gives positions only. A file''s per-point values replace the document''s
+          single number for that attribute; a file attribute and a per-vertex list in the document for
+          the same attribute is a 422 naming both; without the attribute in the file the document''s value
+          applies.'
         content:
           application/json:
             schema:
@@ -267,7 +307,8 @@ paths:
                 mesh:
                   type: string
                   format: binary
-                  description: OBJ ('v x y z' lines) or PLY (ascii or binary) file
+                  description: OBJ ('v x y z' lines), PLY (ascii or binary), NPY or NPZ file (told apart
+                    by content, never by file name)
               type: object
               required:
               - scene
@@ -416,8 +457,9 @@ paths:
         '422':
           description: 'The document (or the Idempotency-Key) is invalid, or one frame''s scene is invalid
             or over a render limit. For a frame, field is ''frames.<k>.<field of the scene>'' (e.g. frames.17.camera.width)
-            and the message starts with ''frame <k>: ''; more frames than max_job_frames is refused with
-            that limit and setting.'
+            and the message starts with ''frame <k>: ''; more frames than max_job_frames, or frames whose
+            check takes more than max_job_expanded_bytes of work (see JobDocument), are refused with code
+            limit_exceeded, that limit and setting.'
           content:
             application/json:
               schema:
@@ -433,7 +475,8 @@ paths:
         description: 'The job document: a scene (the Scene document of POST /v1/render), and ''frames''
           (one JSON merge patch of the scene per frame, RFC 7396) and/or ''animate'' (count frames whose
           values move linearly along tracks). Every frame''s scene is validated, and checked against the
-          render limits, before the job is accepted.'
+          render limits, before the job is accepted: the scene once, each frame''s patch against it, within
+          max_job_frames and max_job_expanded_bytes.'
         content:
           application/json:
             schema:
@@ -1104,7 +1147,8 @@ components:
       description: '``count`` frames with values interpolated along ``tracks``.'
       properties:
         count:
-          description: number of frames
+          description: number of frames (at most the service's max_job_frames); each frame's track values
+            count against max_job_expanded_bytes
           maximum: 100000
           minimum: 1
           title: Count
@@ -1540,7 +1584,28 @@ components:
       description: The job resource (GET /v1/jobs/{job_id}).
     JobDocument:
       additionalProperties: false
-      description: What POST /v1/jobs takes.
+      description: 'What POST /v1/jobs takes: a scene and one merge patch of it per frame.
+
+
+        Limits: the body is at most max_body_bytes; at most max_job_frames frames (a service
+
+        setting, 10,000 by default, never more than 100,000); and the work of checking the frames
+
+        is bounded. The scene is validated once and each frame''s patch against it: every frame''s
+
+        patch (animate tracks expanded), each scene section (mesh, field, camera, render) a patch
+
+        changes, validated again for its frame, and 24 bytes per mesh vertex for each distinct
+
+        mesh, field and render settings of the frames (their grid-cell estimate) count, in bytes
+
+        of JSON, against max_job_expanded_bytes (64 MiB by default); past it the job is refused
+
+        with a 422 limit_exceeded naming that setting. Moving the camera costs a few hundred bytes
+
+        a frame; a frame that replaces the vertices costs the mesh. Only the patches are stored,
+
+        each frame''s scene is built when it is rendered.'
       properties:
         name:
           default: job
@@ -1569,7 +1634,8 @@ components:
             type: array
           - type: 'null'
           default: null
-          description: one JSON merge patch (RFC 7396) of the scene per frame; {} renders it as is
+          description: one JSON merge patch (RFC 7396) of the scene per frame; {} renders it as is (at
+            most max_job_frames of them; each counts against max_job_expanded_bytes)
           title: Frames
         animate:
           anyOf:

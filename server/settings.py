@@ -170,6 +170,13 @@ class Settings(BaseSettings):
     max_job_frames: Annotated[int, Field(ge=1, le=100_000)] = Field(
         default=10_000, description="frames one job may hold"
     )
+    max_job_expanded_bytes: PositiveInt = Field(
+        default=64 * 1024 * 1024,
+        description="work bound of one job submission, in bytes of JSON: every frame's patch "
+        "(animate tracks expanded), plus each scene section (mesh, field, camera, render) a "
+        "frame's patch changes, re-validated for that frame, plus 24 bytes per mesh vertex for "
+        "each distinct mesh, field and render settings the grid-cell estimate runs on",
+    )
     frame_max_failures: Annotated[int, Field(ge=1, le=100)] = Field(
         default=3, description="failed tries (errors, lost workers) before a frame is failed"
     )

@@ -40,11 +40,11 @@ from ..jobs.manager import (
     JobConflict,
     JobNotFound,
     JobView,
+    frame_spec,
 )
-from ..jobs.model import FrameInvalid, JobDocument, frame_scenes
+from ..jobs.model import FrameChecker, FrameInvalid, JobDocument, WorkLimit
 from ..jobs.states import FrameState, JobState
 from ..render.prep import UnrenderableScene
-from ..render.scene import Scene
 from .deps import Service, ServiceDep
 from .errors import ApiError, unrenderable_error, validation_api_error
 from .render import EXR_MEDIA_TYPE, check_cheap_limits, check_cost_limits
@@ -95,7 +95,8 @@ SUBMIT_REQUEST_BODY: dict[str, Any] = {
     "description": "The job document: a scene (the Scene document of POST /v1/render), and "
     "'frames' (one JSON merge patch of the scene per frame, RFC 7396) and/or 'animate' (count "
     "frames whose values move linearly along tracks). Every frame's scene is validated, and "
-    "checked against the render limits, before the job is accepted.",
+    "checked against the render limits, before the job is accepted: the scene once, each "
+    "frame's patch against it, within max_job_frames and max_job_expanded_bytes.",
     "content": {
         "application/json": {
             "schema": {"$ref": "#/components/schemas/JobDocument"},
@@ -148,8 +149,9 @@ SUBMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
         "The document (or the Idempotency-Key) is invalid, or one frame's scene is invalid or "
         "over a render limit. For a "
         "frame, field is 'frames.<k>.<field of the scene>' (e.g. frames.17.camera.width) and "
-        "the message starts with 'frame <k>: '; more frames than max_job_frames is refused "
-        "with that limit and setting."
+        "the message starts with 'frame <k>: '; more frames than max_job_frames, or frames "
+        "whose check takes more than max_job_expanded_bytes of work (see JobDocument), are "
+        "refused with code limit_exceeded, that limit and setting."
     ),
     500: _500,
 }
@@ -412,33 +414,58 @@ def _frame_invalid(exc: FrameInvalid) -> ApiError:
     return err
 
 
-def _check_frames(doc: JobDocument, svc: Service) -> list[Scene]:
-    """Every frame through the gates of POST /v1/render (runs on a worker thread); the
-    frames' validated scenes."""
-    try:
-        scenes = frame_scenes(doc)
-    except FrameInvalid as exc:
-        raise _frame_invalid(exc) from None
+#: what the grid-cell estimate is charged per mesh vertex against max_job_expanded_bytes
+ESTIMATE_BYTES_PER_VERTEX = 24
+
+
+def _work_limit(doc: JobDocument, exc: WorkLimit) -> ApiError:
+    field = "animate" if doc.animate is not None and doc.frames is None else "frames"
+    return ApiError(
+        422,
+        "limit_exceeded",
+        f"{exc}; the limit is {exc.limit} bytes (setting max_job_expanded_bytes): split the "
+        "job, or change fewer or smaller sections of the scene per frame",
+        field=field,
+        limit=exc.limit,
+        setting="max_job_expanded_bytes",
+    )
+
+
+def _check_frames(doc: JobDocument, svc: Service) -> list[tuple[str, str]]:
+    """Every frame through the gates of POST /v1/render (runs on a worker thread), one frame
+    at a time; each frame's ``(patch JSON, spec)``, what the job store keeps. The scene is
+    validated once and each patch against it (model.FrameChecker), so the work and memory of
+    a submission grow with its patches, not with frames x scene, and are bounded by
+    max_job_expanded_bytes."""
     estimate = svc.pool.renderers[0].estimate
+    checker = FrameChecker(doc.scene, budget=svc.settings.max_job_expanded_bytes)
     # The grid-cell count depends on the mesh, the field and the render settings, never on
     # the camera: frames that differ only in their camera (most animations) share one estimate.
-    estimates: dict[str, dict[str, Any]] = {}
-    for k, scene in enumerate(scenes):
-        try:
-            check_cheap_limits(scene, svc)
-            key = _cost_key(scene)
-            if key not in estimates:
-                estimates[key] = estimate(scene)
-            check_cost_limits(scene, estimates[key], svc)
-        except ApiError as err:
-            raise _in_frame(k, err) from None
-        except UnrenderableScene as exc:  # what the render route's handler answers, per frame
-            raise _in_frame(k, unrenderable_error(exc)) from None
-    return scenes
-
-
-def _cost_key(scene: Scene) -> str:
-    return scene.model_dump_json(include={"mesh", "field", "render"})
+    estimates: dict[tuple[str, str, str], dict[str, Any]] = {}
+    out: list[tuple[str, str]] = []
+    try:
+        for k, patch in enumerate(doc.iter_patches()):
+            checked = checker.check(k, patch)
+            scene = checked.scene
+            try:
+                check_cheap_limits(scene, svc)
+                est = estimates.get(checked.cost_key)
+                if est is None:
+                    checker.charge(ESTIMATE_BYTES_PER_VERTEX * len(scene.mesh.vertices), k)
+                    est = estimates[checked.cost_key] = estimate(scene)
+                    if len(estimates) > 256:  # only the cell counts matter, a few at a time
+                        estimates.pop(next(iter(estimates)))
+                check_cost_limits(scene, est, svc)
+            except ApiError as err:
+                raise _in_frame(k, err) from None
+            except UnrenderableScene as exc:  # what the render route's handler answers
+                raise _in_frame(k, unrenderable_error(exc)) from None
+            out.append((checked.patch, frame_spec(scene)))
+    except FrameInvalid as exc:
+        raise _frame_invalid(exc) from None
+    except WorkLimit as exc:
+        raise _work_limit(doc, exc) from None
+    return out
 
 
 def _frame_limit(doc: JobDocument, svc: Service) -> None:
@@ -489,10 +516,10 @@ async def submit_job(
     except ValidationError as exc:
         raise validation_api_error(exc) from None
     _frame_limit(doc, svc)
-    scenes = await anyio.to_thread.run_sync(_check_frames, doc, svc)
+    frames = await anyio.to_thread.run_sync(_check_frames, doc, svc)
     try:
         view, created = await anyio.to_thread.run_sync(
-            lambda: svc.jobs.submit(doc, idempotency_key, scenes=scenes)
+            lambda: svc.jobs.submit(doc, idempotency_key, frames=frames)
         )
     except JobConflict as exc:
         raise ApiError(

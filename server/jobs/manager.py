@@ -44,7 +44,7 @@ from typing import Any
 
 from ..render.scene import Scene
 from .backend import Backend, FrameReport, FrameTask, frame_output
-from .model import JobDocument, frame_scenes, merge_patch
+from .model import JobDocument, check_frames, merge_patch
 from .states import (
     TERMINAL,
     FrameState,
@@ -222,24 +222,24 @@ class JobManager:
         doc: JobDocument,
         idempotency_key: str | None = None,
         *,
-        scenes: Sequence[Scene] | None = None,
+        frames: Sequence[tuple[str, str]] | None = None,
     ) -> tuple[JobView, bool]:
         """The job, and whether it was created now (False: the key was seen with the same
-        document). Validates every frame first (model.FrameInvalid), unless ``scenes`` gives
-        the caller's own validation of them (``model.frame_scenes(doc)``: the HTTP layer has
-        them from its gates); JobConflict when the key was used with another document."""
+        document). Validates every frame first (model.FrameInvalid), unless ``frames`` gives
+        the caller's own check of them: ``(patch JSON, spec)`` per frame, from
+        :func:`model.check_frames` and :func:`frame_spec` (the HTTP layer has them from its
+        gates); JobConflict when the key was used with another document. Only each frame's
+        patch is stored: its scene is built when it is dispatched."""
         document = doc.model_dump(mode="json", by_alias=True)
         digest = document_hash(document)
         if idempotency_key is not None:
             seen = self._seen(idempotency_key, digest)
             if seen is not None:
                 return seen, False
-        if scenes is None:
-            scenes = frame_scenes(doc)
-        frames = [
-            (json.dumps(patch, separators=(",", ":")), _spec_key(scene))
-            for patch, scene in zip(doc.patches(), scenes, strict=True)
-        ]
+        if frames is None:
+            frames = [(f.patch, frame_spec(f.scene)) for f in check_frames(doc)]
+        if len(frames) != doc.frame_count:
+            raise ValueError(f"{len(frames)} checked frames for a job of {doc.frame_count}")
         with self._lock:
             if idempotency_key is not None:
                 seen = self._seen(idempotency_key, digest)  # a submission that raced this one
@@ -716,7 +716,7 @@ def document_hash(document: dict[str, Any]) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def _spec_key(scene: Scene) -> str:
+def frame_spec(scene: Scene) -> str:
     """The facts of a scene that select kernel code (what KernelSpec keys on), as text: the
     job's frames share it unless they animate one of them."""
     noise = scene.field.noise is not None and scene.field.noise.amplitude > 0

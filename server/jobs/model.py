@@ -7,17 +7,25 @@ the generator pipeline tools asked for: ``count`` frames whose values move linea
 With both, ``frames`` must have ``count`` entries and each is merged after its track values,
 so a hand-written patch wins over the generator.
 
-Every frame's scene is validated at submission (:func:`frame_scenes`): a bad frame raises
-:class:`FrameInvalid` naming the frame before anything renders. Nothing here knows HTTP or
-OpenCL.
+Every frame is validated at submission, one at a time (:class:`FrameChecker`): the scene's
+sections (mesh, field, camera, render) are validated once, and a frame re-validates only the
+sections its patch changes, so a frame costs the size of its patch, not of the scene (a
+20,000-vertex mesh is not copied or re-read per frame when the frames move the camera). A bad
+frame raises :class:`FrameInvalid` naming the frame before anything renders; the work of one
+submission is bounded (:class:`WorkLimit`). Frames are stored as their patches; a frame's whole
+scene is built only when it is dispatched. Nothing here knows HTTP or OpenCL.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
 import typing
+from collections import OrderedDict
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -27,6 +35,12 @@ from ..render.scene import Scene
 
 #: frames one job may hold (also a service setting, which may only lower it)
 MAX_FRAMES = 100_000
+
+#: the work bound of one submission, in bytes of JSON (also a service setting,
+#: max_job_expanded_bytes): every frame's patch once expanded, plus the scene sections that
+#: patches change (each re-validated for its frame), plus 24 bytes per vertex for each distinct
+#: mesh, field and render settings the grid-cell estimate runs on
+MAX_EXPANDED_BYTES = 64 * 1024 * 1024
 
 #: tokens a track's JSON pointer may have. The deepest scene member is 4 deep
 #: (/field/noise/offset/0); each token nests the track's patch one level deeper, and the merge
@@ -165,12 +179,28 @@ class Track(_Model):
 class Animate(_Model):
     """``count`` frames with values interpolated along ``tracks``."""
 
-    count: int = Field(ge=1, le=MAX_FRAMES, description="number of frames")
+    count: int = Field(
+        ge=1,
+        le=MAX_FRAMES,
+        description="number of frames (at most the service's max_job_frames); each frame's "
+        "track values count against max_job_expanded_bytes",
+    )
     tracks: list[Track] = Field(default_factory=list, description="the animated values")
 
 
 class JobDocument(_Model):
-    """What POST /v1/jobs takes."""
+    """What POST /v1/jobs takes: a scene and one merge patch of it per frame.
+
+    Limits: the body is at most max_body_bytes; at most max_job_frames frames (a service
+    setting, 10,000 by default, never more than 100,000); and the work of checking the frames
+    is bounded. The scene is validated once and each frame's patch against it: every frame's
+    patch (animate tracks expanded), each scene section (mesh, field, camera, render) a patch
+    changes, validated again for its frame, and 24 bytes per mesh vertex for each distinct
+    mesh, field and render settings of the frames (their grid-cell estimate) count, in bytes
+    of JSON, against max_job_expanded_bytes (64 MiB by default); past it the job is refused
+    with a 422 limit_exceeded naming that setting. Moving the camera costs a few hundred bytes
+    a frame; a frame that replaces the vertices costs the mesh. Only the patches are stored,
+    each frame's scene is built when it is rendered."""
 
     name: str = Field(default="job", min_length=1, max_length=200)
     priority: int = Field(
@@ -180,7 +210,8 @@ class JobDocument(_Model):
     frames: list[dict[str, Json]] | None = Field(
         default=None,
         max_length=MAX_FRAMES,
-        description="one JSON merge patch (RFC 7396) of the scene per frame; {} renders it as is",
+        description="one JSON merge patch (RFC 7396) of the scene per frame; {} renders it as "
+        "is (at most max_job_frames of them; each counts against max_job_expanded_bytes)",
     )
     animate: Animate | None = None
 
@@ -204,10 +235,10 @@ class JobDocument(_Model):
     def frame_count(self) -> int:
         return len(self.frames) if self.frames is not None else self.animate.count  # type: ignore[union-attr]
 
-    def patches(self) -> list[dict[str, Json]]:
-        """Each frame's whole patch: its track values, then its hand-written patch."""
+    def iter_patches(self) -> Iterator[dict[str, Json]]:
+        """Each frame's whole patch, one at a time: its track values, then its hand-written
+        patch."""
         n = self.frame_count
-        out: list[dict[str, Json]] = []
         for k in range(n):
             patch: dict[str, Json] = {}
             if self.animate is not None:
@@ -216,12 +247,16 @@ class JobDocument(_Model):
                     patch = merge_patch(patch, track.patch(t))
             if self.frames is not None:
                 patch = _merge_patches(patch, self.frames[k])
-            out.append(patch)
-        return out
+            yield patch
+
+    def patches(self) -> list[dict[str, Json]]:
+        """Every frame's whole patch (:meth:`iter_patches`, as a list)."""
+        return list(self.iter_patches())
 
     def frame_documents(self) -> list[dict[str, Json]]:
-        """Each frame's scene document (the merge of its patch onto ``scene``)."""
-        return [merge_patch(self.scene, p) for p in self.patches()]
+        """Each frame's whole scene document (the merge of its patch onto ``scene``). This
+        copies the scene once per frame: for tests and tools; the service never calls it."""
+        return [merge_patch(self.scene, p) for p in self.iter_patches()]
 
 
 def _merge_patches(first: dict[str, Json], second: dict[str, Json]) -> dict[str, Json]:
@@ -247,15 +282,182 @@ class FrameInvalid(ValueError):
         super().__init__(f"frame {frame}: {where}: {first['msg']}")
 
 
-def frame_scenes(doc: JobDocument) -> list[Scene]:
-    """Every frame's validated scene, in order; :class:`FrameInvalid` at the first bad one.
+class WorkLimit(ValueError):
+    """Checking the job's frames would take more than ``limit`` bytes of work (see
+    :data:`MAX_EXPANDED_BYTES`); ``frame`` is the frame at which the budget ran out."""
 
-    Validation is strict JSON validation, the same as POST /v1/render's, so a frame that
-    renders alone renders in a job."""
-    scenes = []
-    for k, frame_doc in enumerate(doc.frame_documents()):
+    def __init__(self, frame: int, spent: int, limit: int) -> None:
+        self.frame = frame
+        self.spent = spent
+        self.limit = limit
+        super().__init__(
+            f"checking the job's frames takes more than {limit} bytes of work (at frame "
+            f"{frame}): the frames' patches, the scene sections they change and a grid "
+            "estimate per distinct mesh count against it"
+        )
+
+
+@dataclass(frozen=True)
+class CheckedFrame:
+    """One validated frame of a job."""
+
+    frame: int
+    #: the frame's whole patch of the job's scene, as compact JSON (what the job store keeps)
+    patch: str
+    #: the frame's validated scene; the sections its patch leaves alone are the very objects of
+    #: the job's scene (nothing is copied per frame), so keep it no longer than needed
+    scene: Scene
+    #: which mesh, field and render settings the frame has ('base' for the job scene's own):
+    #: frames with the same key have the same grid-cell estimate
+    cost_key: tuple[str, str, str]
+
+
+#: the scene's sections, each validated on its own (Scene has no validator across them)
+_SECTIONS: dict[str, type[BaseModel]] = {
+    name: typing.cast(type[BaseModel], info.annotation) for name, info in Scene.model_fields.items()
+}
+_DEFAULTS: dict[str, Any] = {
+    name: info.default for name, info in Scene.model_fields.items() if not info.is_required()
+}
+_BAD: Any = object()  # a section that does not validate: the frame's error comes from a full check
+#: validated sections kept for frames that repeat one (texts longer than this are not kept)
+_CACHE_ENTRIES = 64
+_CACHE_TEXT = 64 * 1024
+
+
+def _overlay(target: Json, patch: Json) -> Json:
+    """:func:`merge_patch`, sharing every member the patch leaves alone with ``target`` (the
+    result is only read, never changed: nothing is copied but the path the patch takes)."""
+    if not isinstance(patch, dict):
+        return patch
+    out = dict(target) if isinstance(target, dict) else {}
+    for key, value in patch.items():
+        if value is None:
+            out.pop(key, None)
+        else:
+            out[key] = _overlay(out.get(key), value)
+    return out
+
+
+def _digest(text: str) -> str:
+    return hashlib.blake2b(text.encode("utf-8", "surrogatepass"), digest_size=16).hexdigest()
+
+
+class FrameChecker:
+    """Validates a job's frames against its scene, one frame at a time.
+
+    The scene's sections (mesh, field, camera, render) are validated once; a frame validates
+    only the sections its patch changes, merged onto the scene's (strict JSON validation, the
+    same as POST /v1/render's, so a frame that renders alone renders in a job, and the same
+    verdict as validating the frame's whole scene: a frame that fails is validated whole, for
+    the error of the whole scene). A patch that changes the mesh's radius or strength but not
+    its vertices does not re-read the vertices. :meth:`charge` counts the work against
+    ``budget`` (:class:`WorkLimit` past it)."""
+
+    def __init__(self, scene: dict[str, Json], *, budget: int = MAX_EXPANDED_BYTES) -> None:
+        self.scene = scene
+        self.budget = budget
+        self.spent = 0
+        self._extra = set(scene) - set(_SECTIONS)
+        self._base: dict[str, Any] = {}
+        for name, model in _SECTIONS.items():
+            if name in scene:
+                try:
+                    self._base[name] = model.model_validate_json(
+                        json.dumps(scene[name]), strict=True
+                    )
+                except ValidationError:
+                    self._base[name] = _BAD
+            else:
+                self._base[name] = _DEFAULTS.get(name, _BAD)
+        self._cache: OrderedDict[tuple[str, str], Any] = OrderedDict()
+
+    def charge(self, nbytes: int, frame: int) -> None:
+        """Counts ``nbytes`` of work for ``frame``; :class:`WorkLimit` once over the budget."""
+        self.spent += nbytes
+        if self.spent > self.budget:
+            raise WorkLimit(frame, self.spent, self.budget)
+
+    def check(self, k: int, patch: dict[str, Json]) -> CheckedFrame:
+        """Frame ``k`` of patch ``patch``: :class:`FrameInvalid` if its scene does not
+        validate."""
+        text = json.dumps(patch, separators=(",", ":"))
+        self.charge(len(text), k)
+        deleted = {key for key, value in patch.items() if value is None}
+        unknown = {key for key in patch if key not in _SECTIONS and key not in deleted}
+        if unknown or self._extra - deleted:
+            return self._whole(k, patch, text)
+        sections: dict[str, Any] = {}
+        keys: dict[str, str] = {}
+        for name in _SECTIONS:
+            if name in patch:
+                value, key = self._section(k, name, patch[name])
+            else:
+                value, key = self._base[name], "base"
+            if value is _BAD:
+                return self._whole(k, patch, text)
+            sections[name] = value
+            keys[name] = key
+        scene = Scene.model_construct(**sections)
+        return CheckedFrame(k, text, scene, (keys["mesh"], keys["field"], keys["render"]))
+
+    def _section(self, k: int, name: str, change: Json) -> tuple[Any, str]:
+        if change is None:  # the patch deletes the section
+            return _DEFAULTS.get(name, _BAD), "default"
+        base = self._base[name]
+        merged = _overlay(self.scene.get(name), change)
+        stub = (
+            name == "mesh"
+            and base is not _BAD
+            and isinstance(change, dict)
+            and "vertices" not in change
+            and isinstance(merged, dict)
+            and not isinstance(merged.get("radius"), list)
+            and not isinstance(merged.get("strength"), list)
+        )
+        if stub:
+            # the vertices are the scene's, already valid: check the rest with one of them
+            merged = {**merged, "vertices": [list(base.vertices[0])]}
+        text = json.dumps(merged)
+        self.charge(len(text), k)
+        key = ("stub:" if stub else "") + _digest(text)
+        cached = self._cache.get((name, key))
+        if cached is not None:
+            self._cache.move_to_end((name, key))
+            return cached, key
         try:
-            scenes.append(Scene.model_validate_json(json.dumps(frame_doc), strict=True))
+            value = _SECTIONS[name].model_validate_json(text, strict=True)
+        except ValidationError:
+            return _BAD, key
+        if stub:
+            value = base.model_copy(update={"radius": value.radius, "strength": value.strength})
+        if len(text) <= _CACHE_TEXT:
+            self._cache[(name, key)] = value
+            while len(self._cache) > _CACHE_ENTRIES:
+                self._cache.popitem(last=False)
+        return value, key
+
+    def _whole(self, k: int, patch: dict[str, Json], text: str) -> CheckedFrame:
+        """The frame's whole scene, validated whole (a frame found bad: its error)."""
+        doc = json.dumps(merge_patch(self.scene, patch))
+        self.charge(len(doc), k)
+        try:
+            scene = Scene.model_validate_json(doc, strict=True)
         except ValidationError as exc:
             raise FrameInvalid(k, exc) from None
-    return scenes
+        key = "whole:" + _digest(doc)
+        return CheckedFrame(k, text, scene, (key, key, key))
+
+
+def check_frames(doc: JobDocument, *, budget: int = MAX_EXPANDED_BYTES) -> Iterator[CheckedFrame]:
+    """Every frame of ``doc``, validated, in order (:class:`FrameChecker`); raises
+    :class:`FrameInvalid` at the first bad one, :class:`WorkLimit` when the work runs over
+    ``budget``. A generator: one frame's patch and scene at a time."""
+    checker = FrameChecker(doc.scene, budget=budget)
+    for k, patch in enumerate(doc.iter_patches()):
+        yield checker.check(k, patch)
+
+
+def frame_scenes(doc: JobDocument) -> list[Scene]:
+    """Every frame's validated scene, in order; :class:`FrameInvalid` at the first bad one."""
+    return [f.scene for f in check_frames(doc)]

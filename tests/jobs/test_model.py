@@ -213,3 +213,103 @@ def test_a_track_across_the_whole_float_range_stays_finite_and_in_order() -> Non
     with pytest.raises(FrameInvalid) as info:
         frame_scenes(doc)
     assert info.value.frame == 0 and "camera.width" in str(info.value)
+
+
+# -- issue 13 point 1: the scene validated once, each frame's patch against it
+def _whole(scene_doc, patch):
+    """What validating the frame's whole scene says: its scene, or the error's first loc."""
+    import json
+
+    from isomarch.server.render.scene import Scene
+
+    try:
+        return Scene.model_validate_json(json.dumps(merge_patch(scene_doc, patch)), strict=True)
+    except ValidationError as exc:
+        return exc.errors()[0]["loc"]
+
+
+EQUIVALENCE_CASES = {
+    "nothing": ({}, {}),
+    "camera": ({}, {"camera": {"position": [1, 0, 4]}}),
+    "camera-bad": ({}, {"camera": {"position": [0, 0, 0]}}),  # look_at == position
+    "camera-replaced-by-a-number": ({}, {"camera": 5}),
+    "radius": ({}, {"mesh": {"radius": 0.5}}),
+    "radius-bad": ({}, {"mesh": {"radius": -1}}),
+    "radius-list": ({}, {"mesh": {"radius": [0.5, 0.6]}}),
+    "radius-list-too-short": ({}, {"mesh": {"radius": [0.5]}}),
+    "radius-list-in-the-scene": ({"mesh.radius": [0.5, 0.6]}, {"mesh": {"strength": 2}}),
+    "strength-int": ({}, {"mesh": {"strength": 2}}),
+    "strength-string": ({}, {"mesh": {"strength": "2"}}),
+    "mesh-unknown-member": ({}, {"mesh": {"colour": 1}}),
+    "vertices": ({}, {"mesh": {"vertices": [[0, 0, 0]]}}),
+    "vertices-out-of-range": ({}, {"mesh": {"vertices": [[1e9, 0, 0]]}}),
+    "mesh-deleted": ({}, {"mesh": None}),
+    "render-deleted": ({"render": {"method": "march"}}, {"render": None}),
+    "render-method": ({}, {"render": {"method": "march", "channels": ["T", "N", "T"]}}),
+    "render-bad": ({}, {"render": {"method": "nope"}}),
+    "unknown-section": ({}, {"lights": {}}),
+    "unknown-section-deleted": ({"lights": {}}, {"lights": None}),
+    "unknown-section-in-the-scene": ({"lights": {}}, {}),
+    "scene-without-camera-frames-give-it": (
+        {"camera": None},
+        {"camera": {"position": [0, 0, 4], "look_at": [0, 0, 0], "fov_y_deg": 40,
+                    "width": 32, "height": 24}},
+    ),
+    "scene-bad-camera-patched-good": ({"camera.width": 0}, {"camera": {"width": 8}}),
+    "scene-bad-camera-left-bad": ({"camera.width": 0}, {"mesh": {"radius": 0.5}}),
+    "noise-deleted": ({}, {"field": {"noise": None}}),
+    "height-float": ({}, {"camera": {"height": 24.5}}),
+}
+
+
+@pytest.mark.parametrize(("changes", "patch"), EQUIVALENCE_CASES.values(),
+                         ids=EQUIVALENCE_CASES.keys())
+def test_checking_a_patch_against_the_scene_is_validating_the_whole_frame(changes, patch) -> None:
+    """FrameChecker validates only the sections a patch changes; its verdict, scene and error
+    are those of validating the frame's whole scene, as submission did before."""
+    from isomarch.server.jobs.model import FrameChecker
+
+    doc = scene()
+    for path, value in changes.items():
+        *head, last = path.split(".")
+        node = doc
+        for key in head:
+            node = node[key]
+        if value is None:
+            node.pop(last)
+        else:
+            node[last] = value
+    want = _whole(doc, patch)
+    try:
+        got = FrameChecker(doc).check(3, patch).scene
+    except FrameInvalid as exc:
+        assert exc.frame == 3
+        assert exc.error.errors()[0]["loc"] == want
+        return
+    assert not isinstance(want, tuple), f"whole validation refuses it at {want}"
+    assert got.model_dump() == want.model_dump()
+
+
+def test_frames_share_the_scene_sections_their_patches_leave_alone() -> None:
+    from isomarch.server.jobs.model import check_frames
+
+    doc = _job(animate={"count": 3, "tracks": [
+        {"path": "/camera/position", "from": [0, 0, 4], "to": [1, 0, 4]},
+        {"path": "/mesh/radius", "from": 0.7, "to": 0.8}]})
+    frames = list(check_frames(doc))
+    assert frames[0].scene.field is frames[1].scene.field is frames[2].scene.field
+    # the radius changes, the vertices are the scene's own objects
+    assert frames[0].scene.mesh.vertices is frames[2].scene.mesh.vertices
+    assert [f.scene.mesh.radius for f in frames] == [0.7, 0.75, 0.8]
+    assert len({f.cost_key for f in frames}) == 3
+    assert frames[1].patch == '{"camera":{"position":[0.5,0.0,4.0]},"mesh":{"radius":0.75}}'
+
+
+def test_the_work_of_checking_frames_is_bounded() -> None:
+    from isomarch.server.jobs.model import WorkLimit, check_frames
+
+    doc = _job(frames=[{"mesh": {"vertices": [[0.1 * k, 0, 0]] * 50}} for k in range(20)])
+    with pytest.raises(WorkLimit) as info:
+        list(check_frames(doc, budget=10_000))
+    assert info.value.limit == 10_000 and 0 < info.value.frame < 20
+    assert len(list(check_frames(doc, budget=100_000))) == 20
