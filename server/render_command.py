@@ -46,8 +46,10 @@ def render_command(
         Path | None,
         typer.Option(
             "--mesh",
-            help="OBJ or PLY file whose vertices replace "
-            "mesh.vertices (radius and strength stay per document)",
+            help="OBJ, PLY, NPY or NPZ file whose points replace mesh.vertices; its per-point "
+            "radius (PLY radius/pscale/scale, NPY column 4, NPZ radius/pscale) and strength "
+            "(PLY strength/density, NPY column 5, NPZ strength) replace the document's single "
+            "number; a per-vertex list in the document for the same attribute is an error",
         ),
     ] = None,
     method: Annotated[str | None, typer.Option(help="grid, march or segment")] = None,
@@ -73,7 +75,7 @@ def render_command(
     compression: Annotated[str, typer.Option(help="zip, zips, piz, dwaa or none")] = "zip",
 ) -> None:
     """Render SCENE_FILE to an OpenEXR frame with the OpenCL renderer."""
-    from .render.mesh import MeshError, file_type_of, load_vertices
+    from .render.mesh import MeshError, apply_points, file_type_of, load_points
     from .render.scene import Scene
 
     t0 = time.perf_counter()
@@ -87,13 +89,13 @@ def render_command(
         raise _fail(f"{scene_file} must hold a JSON object")
     if mesh is not None:
         try:
-            verts = load_vertices(mesh.read_bytes(), file_type_of(mesh.name))
+            points = load_points(mesh.read_bytes(), file_type_of(mesh.name))
+            apply_points(doc, points)
         except OSError as exc:
             raise _fail(f"cannot read {mesh}: {exc.strerror}") from None
-        except MeshError as exc:
+        except MeshError as exc:  # AttributeConflict included: it names both places
             raise _fail(f"{mesh}: {exc}") from None
-        _merge(doc, ("mesh", "vertices"), verts.tolist())
-        typer.echo(f"mesh      {mesh.name}: {verts.shape[0]} vertices")
+        typer.echo(f"mesh      {mesh.name}: {points.describe()}")
     for path, value in (
         (("render", "method"), method),
         (("render", "grid", "resolution"), resolution),

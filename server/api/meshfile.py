@@ -1,11 +1,12 @@
-"""Vertex positions out of an uploaded OBJ or PLY file, read from memory.
+"""Points out of an uploaded OBJ, PLY, NPY or NPZ file, read from memory.
 
-Parsing is trimesh's (``render.mesh.load_vertices``, the same reader as the command line); this
-module only adds what an upload needs first: the type from the file's magic (PLY starts with
-``ply``, anything else is read as OBJ), the vertex limit checked from a cheap count before
-anything is parsed, and one :class:`MeshFileError` with a message fit for a client (no paths, no
-internals). Only vertices matter (FIELD.md section 2: faces are ignored); an OBJ ``mtllib`` is
-never followed.
+Parsing is ``render.mesh.load_points`` (the same reader as the command line, trimesh for OBJ and
+PLY, with the per-point radius and strength attributes documented there); this module only adds
+what an upload needs first: the type from the file's magic (NPY starts with ``\x93NUMPY``, NPZ
+is a zip, PLY starts with ``ply``, anything else is read as OBJ), the vertex limit checked from
+a cheap count before anything is parsed (NPY/NPZ: from the array headers), and one
+:class:`MeshFileError` with a message fit for a client (no paths, no internals). Only points
+matter (FIELD.md section 2: faces are ignored); an OBJ ``mtllib`` is never followed.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import re
 
 import numpy as np
 
-from ..render.mesh import MeshError, load_vertices
+from ..render.mesh import MeshError, Points, TooManyPoints, load_points, sniff_type
 
 _PLY_VERTEX_COUNT = re.compile(rb"^element[ \t]+vertex[ \t]+(\S+)[ \t]*$", re.MULTILINE)
 _MAX_HEADER = 64 * 1024
@@ -69,8 +70,16 @@ def _obj_vertex_lines(data: bytes) -> bytes:
     return b"\n".join(out) + b"\n"
 
 
-def read_vertices(data: bytes, max_vertices: int) -> np.ndarray:
-    """Vertex positions (N, 3) float64 of an OBJ or PLY file's bytes."""
+def read_points(data: bytes, max_vertices: int) -> Points:
+    """The points (positions, and per-point radius / strength where present) of an uploaded
+    OBJ, PLY, NPY or NPZ file's bytes."""
+    if sniff_type(data) in ("npy", "npz"):
+        try:
+            return load_points(data, sniff_type(data), max_vertices=max_vertices)
+        except TooManyPoints as exc:
+            raise TooManyVertices(exc.count, exc.limit) from None
+        except MeshError as exc:
+            raise MeshFileError(str(exc)) from None
     file_type, count = _declared_vertices(data)
     if count > max_vertices:
         raise TooManyVertices(count, max_vertices)
@@ -79,11 +88,16 @@ def read_vertices(data: bytes, max_vertices: int) -> np.ndarray:
     if file_type == "obj":
         data = _obj_vertex_lines(data)
     try:
-        verts = load_vertices(data, file_type, max_vertices=max_vertices)
+        points = load_points(data, file_type, max_vertices=max_vertices)
     except MeshError as exc:
         raise MeshFileError(str(exc)) from None
-    if verts.shape[0] != count:
+    if points.count != count:
         raise MeshFileError(
-            f"the {file_type.upper()} file declares {count} vertices but holds {verts.shape[0]}"
+            f"the {file_type.upper()} file declares {count} vertices but holds {points.count}"
         )
-    return verts
+    return points
+
+
+def read_vertices(data: bytes, max_vertices: int) -> np.ndarray:
+    """Vertex positions (N, 3) float64 of an uploaded file's bytes (:func:`read_points`)."""
+    return read_points(data, max_vertices).positions

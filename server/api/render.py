@@ -21,10 +21,12 @@ import anyio
 from fastapi import APIRouter, Request, Response
 from pydantic import ValidationError
 
+from ..render.mesh import AttributeConflict, apply_points
+from ..render.preview import MAX_SIZE, MIN_SIZE, PNG_MEDIA_TYPE, png_preview
 from ..render.scene import Channel, Scene
 from .deps import Service, ServiceDep
 from .errors import ApiError, validation_api_error
-from .meshfile import MeshFileError, TooManyVertices, read_vertices
+from .meshfile import MeshFileError, TooManyVertices, read_points
 from .pool import Deadline, QueueFull, RendererLike, RenderTimedOut
 from .schemas import Limits, RenderCheck, error_doc, header_doc
 from .security import Authorized
@@ -68,8 +70,15 @@ EXAMPLE_SCENE: dict[str, Any] = {
 SCENE_REQUEST_BODY: dict[str, Any] = {
     "required": True,
     "description": "The scene document (application/json), or a multipart body with the scene "
-    "document in part 'scene' and an OBJ or PLY file in part 'mesh' whose vertices replace "
-    "mesh.vertices (faces are ignored).",
+    "document in part 'scene' and an OBJ, PLY, NPY or NPZ file in part 'mesh' whose points "
+    "replace mesh.vertices (faces are ignored). Per-point radius and strength are read from "
+    "PLY vertex properties (radius: 'radius', 'pscale' or 'scale'; strength: 'strength' or "
+    "'density'; first present wins, case-insensitive), from NPY columns ((N, 3) positions, "
+    "(N, 4) + radius, (N, 5) + radius and strength) and from NPZ arrays ('P' or 'positions' "
+    "(N, 3), 'radius' or 'pscale' (N,), 'strength' (N,)); OBJ gives positions only. A file's "
+    "per-point values replace the document's single number for that attribute; a file "
+    "attribute and a per-vertex list in the document for the same attribute is a 422 naming "
+    "both; without the attribute in the file the document's value applies.",
     "content": {
         "application/json": {
             "schema": {"$ref": "#/components/schemas/Scene"},
@@ -85,7 +94,8 @@ SCENE_REQUEST_BODY: dict[str, Any] = {
                     "mesh": {
                         "type": "string",
                         "format": "binary",
-                        "description": "OBJ ('v x y z' lines) or PLY (ascii or binary) file",
+                        "description": "OBJ ('v x y z' lines), PLY (ascii or binary), NPY "
+                        "or NPZ file (told apart by content, never by file name)",
                     },
                 },
             },
@@ -118,14 +128,25 @@ COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
 
 RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {
-        "description": "The frame: an OpenEXR file (scanline, float32 channels R, G, B, A, Z "
-        "and those asked for in render.channels). Render statistics are in the headers.",
-        "content": {EXR_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+        "description": "The frame, as the Accept header asks. image/x-exr (the default, also "
+        "for no Accept or */*): an OpenEXR file (scanline; R, G, B, A as half, Z and the "
+        "channels asked for in render.channels as float32; header attributes software, "
+        "chromaticities (Rec.709, D65) and colorInteropID lin_rec709_scene). image/png: a "
+        "preview of the beauty, 8-bit sRGB RGB without alpha: the premultiplied R, G, B "
+        "composited over black, each value clamped to [0, 1] and put through the sRGB "
+        "transfer function; query parameter size makes it a thumbnail. Render statistics are "
+        "in the headers.",
+        "content": {
+            EXR_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
+            PNG_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
+        },
         "headers": {
-            "ETag": header_doc("content hash of the EXR file"),
+            "ETag": header_doc("content hash of the file (EXR or PNG)"),
             "X-Isomarch-Stats": header_doc("every render statistic, as one JSON object"),
             "X-Isomarch-Queue-Seconds": header_doc("time spent waiting for a device", "number"),
-            "X-Isomarch-Encode-Seconds": header_doc("time spent writing the EXR file", "number"),
+            "X-Isomarch-Encode-Seconds": header_doc(
+                "time spent writing the file (EXR or PNG)", "number"
+            ),
             "X-Isomarch-Device": header_doc("the OpenCL device that rendered the frame"),
             "X-Isomarch-Method": header_doc("'grid' or 'march'"),
             "X-Isomarch-Prep-Seconds": header_doc("host and device preparation time", "number"),
@@ -142,6 +163,9 @@ RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {
         },
     },
     **COMMON_ERRORS,
+    406: error_doc(
+        "The Accept header allows neither image/x-exr nor image/png (field: Accept)."
+    ),
     503: error_doc(
         "Every device is busy and the queue is full (or the wait passed queue_timeout_s). "
         "Retry after the number of seconds in Retry-After. A full queue is answered as soon "
@@ -179,7 +203,9 @@ def _limit_error(field: str, message: str, limit: int, setting: str) -> ApiError
 
 
 def build_scene(upload: SceneUpload, max_vertices: int) -> Scene:
-    """The validated scene; an uploaded mesh file's vertices replace mesh.vertices."""
+    """The validated scene; an uploaded mesh file's points replace mesh.vertices, and its
+    per-point radius and strength the document's single numbers (render.mesh.apply_points:
+    a per-vertex list in the document with the same attribute in the file is a 422)."""
     try:
         if upload.mesh_file is None:
             return Scene.model_validate_json(upload.scene_json, strict=True)
@@ -197,14 +223,17 @@ def build_scene(upload: SceneUpload, max_vertices: int) -> Scene:
                 field="scene",
             )
         try:
-            vertices = read_vertices(upload.mesh_file, max_vertices)
+            points = read_points(upload.mesh_file, max_vertices)
         except TooManyVertices as exc:
             raise _limit_error(
                 "mesh.vertices", f"{exc.count} vertices", max_vertices, "max_vertices"
             ) from None
         except MeshFileError as exc:
             raise ApiError(422, "validation_error", str(exc), field="mesh") from None
-        doc.setdefault("mesh", {})["vertices"] = vertices.tolist()
+        try:
+            apply_points(doc, points)
+        except AttributeConflict as exc:
+            raise ApiError(422, "validation_error", str(exc), field=exc.field) from None
         return Scene.model_validate_json(json.dumps(doc), strict=True)
     except ValidationError as exc:
         raise validation_api_error(exc) from None
@@ -248,14 +277,16 @@ def check_cost_limits(scene: Scene, estimate: dict[str, Any], svc: Service) -> N
 
 
 async def _admit(
-    request: Request, svc: Service, shed: bool = False
+    request: Request, svc: Service, shed: bool = False, upload: SceneUpload | None = None
 ) -> tuple[Scene, dict[str, Any]]:
     """Every gate up to the queue; the scene and the renderer's cost estimate.
 
     With ``shed``, a full queue is answered right after the body is read (never before: a
     response to a body still being sent gets the connection reset under the client), so a
-    refused request costs no validation and no estimate."""
-    upload = await read_scene_upload(request, _body_limits(svc))
+    refused request costs no validation and no estimate. ``upload``: the body, when the
+    caller has read it already."""
+    if upload is None:
+        upload = await read_scene_upload(request, _body_limits(svc))
     if shed:
         try:
             svc.pool.admit_or_raise()
@@ -308,28 +339,133 @@ def _queue_full_error(svc: Service, exc: QueueFull) -> ApiError:
     )
 
 
+# -- content negotiation (EXR or a PNG preview)
+#: what the render route can answer, in order of preference when Accept ranks them equally
+IMAGE_MEDIA_TYPES = (EXR_MEDIA_TYPE, PNG_MEDIA_TYPE)
+
+
+def _accept_ranges(accept: str) -> list[tuple[str, float]]:
+    """(media range, q) of each item of an Accept header; an unreadable q counts as 0."""
+    out = []
+    for item in accept.split(","):
+        media, *params = (p.strip() for p in item.split(";"))
+        if not media:
+            continue
+        q = 1.0
+        for param in params:
+            key, _, value = param.partition("=")
+            if key.strip().lower() == "q":
+                try:
+                    q = float(value.strip())
+                except ValueError:
+                    q = 0.0
+                if not 0.0 <= q <= 1.0:
+                    q = 0.0
+        out.append((media.lower(), q))
+    return out
+
+
+def negotiate_image(accept: str | None, offers: tuple[str, ...] = IMAGE_MEDIA_TYPES) -> str | None:
+    """The media type of ``offers`` that ``accept`` ranks highest (RFC 9110 section 12.5.1: the
+    most specific matching range gives each offer its q; q = 0 refuses it); ties go to the
+    earlier offer. No Accept header (or an empty one) takes the first offer; None when the
+    header allows none of them."""
+    if accept is None or not accept.strip():
+        return offers[0]
+    ranges = _accept_ranges(accept)
+    best, best_q = None, 0.0
+    for offer in offers:
+        kind = offer.split("/")[0] + "/*"
+        q = None
+        for pattern in (offer, kind, "*/*"):  # most specific first
+            qs = [rq for media, rq in ranges if media == pattern]
+            if qs:
+                q = max(qs)
+                break
+        if q is not None and q > best_q:
+            best, best_q = offer, q
+    return best
+
+
+def _preview_size(request: Request) -> int | None:
+    """The ``size`` query parameter: None, or an int in [MIN_SIZE, MAX_SIZE]; else a 422."""
+    raw = request.query_params.getlist("size")
+    if not raw:
+        return None
+    bad = ApiError(
+        422,
+        "validation_error",
+        f"size must be one integer, {MIN_SIZE} <= size <= {MAX_SIZE} (the preview's longest "
+        "side in pixels)",
+        field="size",
+        limit=MAX_SIZE,
+    )
+    if len(raw) != 1:
+        raise bad
+    try:
+        size = int(raw[0].strip(), 10)
+    except ValueError:
+        raise bad from None
+    if not MIN_SIZE <= size <= MAX_SIZE:
+        raise bad
+    return size
+
+
+def _not_acceptable(accept: str | None) -> ApiError:
+    shown = (accept or "")[:80]
+    return ApiError(
+        406,
+        "not_acceptable",
+        f"Accept {shown!r} allows neither {EXR_MEDIA_TYPE} (the frame) nor {PNG_MEDIA_TYPE} "
+        "(a preview of its beauty)",
+        field="Accept",
+    )
+
+
+SIZE_PARAMETER: dict[str, Any] = {
+    "name": "size",
+    "in": "query",
+    "required": False,
+    "description": "With Accept: image/png, the preview's longest side in pixels: the frame is "
+    "shrunk to it (aspect ratio kept, the other side rounded, each preview pixel the area "
+    "average of the frame's linear pixels), never enlarged. Ignored for EXR.",
+    "schema": {"type": "integer", "minimum": MIN_SIZE, "maximum": MAX_SIZE},
+}
+
+
 # -- the routes
 @router.post(
     "/render",
     operation_id="renderFrame",
-    summary="Render one frame of a scene to an OpenEXR file",
+    summary="Render one frame of a scene to an OpenEXR file (or a PNG preview of it)",
     response_class=Response,
     responses=RENDER_RESPONSES,
-    openapi_extra={"requestBody": SCENE_REQUEST_BODY},
+    openapi_extra={"requestBody": SCENE_REQUEST_BODY, "parameters": [SIZE_PARAMETER]},
 )
 async def render_frame(request: Request, svc: ServiceDep) -> Response:
     settings = svc.settings
     m = svc.metrics
-    scene, _ = await _admit(request, svc, shed=True)
+    accept = request.headers.get("accept")
+    media_type = negotiate_image(accept)
+    # Accept and size are refused only once the body is read (a response to a body still
+    # being sent gets the connection reset under the client); size is checked for EXR too
+    upload = await read_scene_upload(request, _body_limits(svc))
+    if media_type is None:
+        raise _not_acceptable(accept)
+    size = _preview_size(request)
+    scene, _ = await _admit(request, svc, shed=True, upload=upload)
 
     def work(renderer: RendererLike, cancel: Deadline) -> tuple[dict[str, Any], bytes, float]:
         frame = renderer.render(scene, cancel=cancel)
         t = time.perf_counter()
-        exr = frame.to_exr()
-        return dict(frame.stats), exr, time.perf_counter() - t
+        if media_type == PNG_MEDIA_TYPE:
+            data = png_preview(frame.channels, size)
+        else:
+            data = frame.to_exr()
+        return dict(frame.stats), data, time.perf_counter() - t
 
     try:
-        (stats, exr, encode_s), job = await _unless_disconnected(
+        (stats, body, encode_s), job = await _unless_disconnected(
             request,
             svc.pool.render(
                 work, budget_s=settings.render_timeout_s, grace_s=settings.render_grace_s
@@ -373,8 +509,9 @@ async def render_frame(request: Request, svc: ServiceDep) -> Response:
     headers = stats_headers(stats)
     headers["X-Isomarch-Queue-Seconds"] = f"{job.queue_s:.6g}"
     headers["X-Isomarch-Encode-Seconds"] = f"{encode_s:.6g}"
-    headers["ETag"] = '"' + hashlib.sha256(exr).hexdigest()[:32] + '"'
-    return Response(content=exr, media_type=EXR_MEDIA_TYPE, headers=headers)
+    headers["ETag"] = '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
+    headers["Vary"] = "Accept"
+    return Response(content=body, media_type=media_type, headers=headers)
 
 
 class ClientGone(Exception):

@@ -12,6 +12,14 @@ translation in the last row (see :func:`camera_matrices`). M44f is float32: for 
 1e7 from the origin its translation row is only good to about 1 world unit; the pixels do not
 depend on it.
 
+Every file also names what made it and what its colours mean: ``software`` (string,
+``"isomarch <version>"``), ``chromaticities`` (Rec.709 / sRGB primaries, D65 white:
+:data:`REC709_CHROMATICITIES`) and ``colorInteropID`` = ``"lin_rec709_scene"`` (the Color Interop
+Forum's ID of linear, scene-referred Rec.709, the attribute OpenEXR 3.4 added: the pixel values
+are linear, which chromaticities alone cannot say). A frame of a job also carries
+``isomarch/job`` (string, the job id) and ``isomarch/frame`` (int, the frame number), given as
+``encode_exr(..., job=..., frame=...)``.
+
 Compression ``"zip"`` by default; ``"none"``, ``"rle"``, ``"zips"``, ``"piz"`` are lossless too.
 ``"dwaa"`` and ``"dwab"`` are lossy on the channels OpenEXR classifies as colour by the suffix
 after the last dot: R, G, B and Y, which includes ``N.Y`` and ``P.Y``; other channels stay
@@ -29,6 +37,7 @@ from collections.abc import Mapping
 import numpy as np
 import OpenEXR
 
+from .preview import software
 from .scene import Camera
 
 #: Channels written as HALF; all others are FLOAT.
@@ -64,8 +73,19 @@ RESERVED_ATTRIBUTES = frozenset(
         "tiles",
         "worldToCamera",
         "worldToNDC",
+        "software",
+        "chromaticities",
+        "colorInteropID",
+        "isomarch/job",
+        "isomarch/frame",
     }
 )
+
+#: Rec.709 primaries and D65 white, as (red.x, red.y, green.x, green.y, blue.x, blue.y,
+#: white.x, white.y): the ``chromaticities`` attribute of every frame.
+REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
+#: The Color Interop Forum's ID of linear, scene-referred Rec.709 (``colorInteropID``).
+COLOR_INTEROP_ID = "lin_rec709_scene"
 
 _INT32 = (-(2**31), 2**31 - 1)
 
@@ -148,12 +168,32 @@ def _check_extra(extra: Mapping[str, str | float | int] | None) -> dict[str, str
     return out
 
 
+def _job_attributes(job: str | None, frame: int | None) -> dict[str, str | int]:
+    out: dict[str, str | int] = {}
+    if job is not None:
+        if not isinstance(job, str):
+            raise TypeError(f"job must be a str, not {type(job).__name__}")
+        if not job or len(job) > 200 or not job.isprintable():
+            raise ValueError(f"job must be a non-empty printable string of at most 200 "
+                             f"characters, not {job!r}")
+        out["isomarch/job"] = job
+    if frame is not None:
+        if isinstance(frame, (bool, np.bool_)) or not isinstance(frame, (int, np.integer)):
+            raise TypeError(f"frame must be an int, not {type(frame).__name__}")
+        if not _INT32[0] <= int(frame) <= _INT32[1]:
+            raise ValueError(f"frame must fit an int32, not {frame}")
+        out["isomarch/frame"] = int(frame)
+    return out
+
+
 def encode_exr(
     channels: Mapping[str, np.ndarray],
     camera: Camera,
     *,
     compression: str = "zip",
     extra_header: Mapping[str, str | float | int] | None = None,
+    job: str | None = None,
+    frame: int | None = None,
 ) -> bytes:
     """Encode one frame as an OpenEXR file in memory.
 
@@ -170,6 +210,11 @@ def encode_exr(
         Further attributes (render statistics, ...). Strings are written as ``string``, ints as
         ``int`` (bools as 0/1; ints outside int32 as ``float``), floats as ``float`` (32-bit).
         Names in :data:`RESERVED_ATTRIBUTES` are refused.
+    job : str, optional
+        The id of the job the frame belongs to, written as ``isomarch/job`` (string).
+    frame : int, optional
+        The frame's number in its job (as the job numbers its frames), written as
+        ``isomarch/frame`` (int).
 
     Returns
     -------
@@ -179,9 +224,11 @@ def encode_exr(
     Raises
     ------
     ValueError
-        A channel of the wrong shape or type, an unknown compression, a reserved attribute.
+        A channel of the wrong shape or type, an unknown compression, a reserved attribute,
+        an empty or unprintable job id, a frame number outside int32.
     TypeError
-        An extra attribute value of another type.
+        An extra attribute value of another type; a job id that is not a str, a frame number
+        that is not an int.
     """
     if not isinstance(camera, Camera):
         raise TypeError("camera must be a scene.Camera")
@@ -197,6 +244,10 @@ def encode_exr(
     window = ((0, 0), (w - 1, h - 1))
     header: dict[str, object] = {
         **_check_extra(extra_header),
+        **_job_attributes(job, frame),
+        "software": software(),
+        "chromaticities": REC709_CHROMATICITIES,
+        "colorInteropID": COLOR_INTEROP_ID,
         "type": OpenEXR.scanlineimage,
         "compression": comp,
         "lineOrder": OpenEXR.INCREASING_Y,

@@ -1,13 +1,21 @@
-"""The OBJ and PLY vertex readers, against files written independently (tests/api/helpers.py)."""
+"""The upload readers (OBJ, PLY, NPY, NPZ), against files written independently
+(tests/api/helpers.py)."""
 
 from __future__ import annotations
+
+import io
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
-from isomarch.server.api.meshfile import MeshFileError, TooManyVertices, read_vertices
+from isomarch.server.api.meshfile import (
+    MeshFileError,
+    TooManyVertices,
+    read_points,
+    read_vertices,
+)
 
 from .helpers import obj_bytes, ply_bytes
 
@@ -70,3 +78,69 @@ def test_the_vertex_limit_is_checked_before_reading(fmt: str) -> None:
 def test_bad_files_raise_mesh_file_error(data: bytes) -> None:
     with pytest.raises(MeshFileError):
         read_vertices(data, 100)
+
+
+# -- per-point attributes and array files, as an upload reads them (told apart by content)
+def _npy(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr)
+    return buf.getvalue()
+
+
+def _npz(**arrays: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+PTS = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.5]])
+
+
+def test_ply_pscale_and_strength_are_read() -> None:
+    header = (
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nproperty float pscale\nproperty float strength\nend_header\n"
+    )
+    body = "".join(f"{x} {y} {z} {0.1 * (i + 1)} {i - 1}\n" for i, (x, y, z) in enumerate(PTS))
+    p = read_points((header + body).encode(), 10)
+    np.testing.assert_array_equal(p.positions, PTS)
+    np.testing.assert_allclose(p.radius, [0.1, 0.2, 0.3], rtol=1e-6)
+    np.testing.assert_array_equal(p.strength, [-1, 0, 1])
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        pytest.param(_npy(PTS), id="npy"),
+        pytest.param(_npz(P=PTS), id="npz-P"),
+        pytest.param(_npz(positions=PTS, radius=np.ones(3)), id="npz-positions"),
+    ],
+)
+def test_array_files_are_told_apart_by_content(data: bytes) -> None:
+    np.testing.assert_array_equal(read_points(data, 10).positions, PTS)
+    np.testing.assert_array_equal(read_vertices(data, 10), PTS)
+
+
+@pytest.mark.parametrize("kind", ["npy", "npz"])
+def test_the_array_point_limit_is_checked(kind: str) -> None:
+    arr = np.zeros((11, 4))
+    arr[:, 3] = 1.0
+    data = _npy(arr) if kind == "npy" else _npz(P=arr[:, :3])
+    with pytest.raises(TooManyVertices) as exc:
+        read_points(data, 10)
+    assert (exc.value.count, exc.value.limit) == (11, 10)
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        (_npy(np.zeros((3, 7))), r"shape \(3, 7\)"),
+        (_npy(np.array([[0, 0, 0, -1.0]])), "negative radius"),
+        (_npy(np.array([[np.nan, 0, 0]])), "non-finite"),
+        (_npz(P=PTS, pscale=np.array([1.0, 0.0, 1.0])), "'pscale' has a radius of 0"),
+        (_npz(P=PTS[:, :2]), r"'P' has shape \(3, 2\)"),
+    ],
+)
+def test_bad_array_files_raise_mesh_file_error(data: bytes, match: str) -> None:
+    with pytest.raises(MeshFileError, match=match):
+        read_points(data, 100)

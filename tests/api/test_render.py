@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 
 import numpy as np
@@ -119,3 +120,108 @@ def test_the_client_file_name_is_never_used(client: TestClient) -> None:
         "/v1/render", files=_multipart(scene(), obj_bytes(MESH), filename="../../etc/passwd")
     )
     assert r.status_code == 200, r.text
+
+
+# -- per-point attributes in an uploaded file
+RADII = np.array([0.7, 0.5, 0.35])
+STRENGTHS = np.array([1.0, 0.6, 1.4])
+
+
+def _ply_with(props: dict[str, np.ndarray]) -> bytes:
+    """A binary PLY of MESH with double x, y, z and ``props`` (a particle cache: no faces)."""
+    cols = {"x": MESH[:, 0], "y": MESH[:, 1], "z": MESH[:, 2], **props}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(MESH)}"]
+    header += [f"property double {n}" for n in cols] + ["end_header"]
+    rec = np.zeros(len(MESH), dtype=[(n, "<f8") for n in cols])
+    for n, c in cols.items():
+        rec[n] = c
+    return ("\n".join(header) + "\n").encode() + rec.tobytes()
+
+
+def _npy(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr)
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize(
+    "mesh_file",
+    [
+        pytest.param(_ply_with({"pscale": RADII, "strength": STRENGTHS}), id="ply-pscale"),
+        pytest.param(_ply_with({"radius": RADII, "density": STRENGTHS}), id="ply-radius"),
+        pytest.param(_npy(np.column_stack([MESH, RADII, STRENGTHS])), id="npy-5"),
+    ],
+)
+def test_per_point_attributes_of_a_file_replace_the_single_numbers(
+    client: TestClient, mesh_file: bytes
+) -> None:
+    twin = scene(**{"mesh.vertices": MESH.tolist(), "mesh.radius": RADII.tolist(),
+                    "mesh.strength": STRENGTHS.tolist()})
+    as_json = client.post("/v1/render", json=twin)
+    doc = scene(**{"mesh.vertices": [[9.0, 9.0, 9.0]], "mesh.radius": 0.05,
+                   "mesh.strength": 3.0})  # the file's values win over these single numbers
+    as_file = client.post("/v1/render", files=_multipart(doc, mesh_file, "cache.1001.bin"))
+    assert as_json.status_code == 200, as_json.text
+    assert as_file.status_code == 200, as_file.text
+    _, a = decode_exr(as_json.content)
+    _, b = decode_exr(as_file.content)
+    np.testing.assert_array_equal(a["A"], b["A"])
+    np.testing.assert_array_equal(a["Z"], b["Z"])
+    # and they matter: the document's own numbers give another image
+    _, c = decode_exr(client.post("/v1/render", json=scene(**{
+        "mesh.vertices": MESH.tolist(), "mesh.radius": 0.5})).content)
+    assert not np.array_equal(a["A"], c["A"])
+
+
+def test_a_file_radius_needs_no_radius_in_the_document(client: TestClient) -> None:
+    doc = scene()
+    del doc["mesh"]["radius"], doc["mesh"]["vertices"]
+    r = client.post("/v1/render", files=_multipart(doc, _npy(np.column_stack([MESH, RADII]))))
+    assert r.status_code == 200, r.text
+    # with neither, the scene model names the missing field
+    r = client.post("/v1/render", files=_multipart(doc, _npy(MESH)))
+    assert r.status_code == 422 and r.json()["field"] == "mesh.radius", r.text
+
+
+@pytest.mark.parametrize("what", ["radius", "strength"])
+def test_a_file_attribute_and_a_document_list_is_a_422_naming_both(
+    client: TestClient, what: str
+) -> None:
+    doc = scene(**{"mesh.vertices": MESH.tolist(), f"mesh.{what}": [0.5, 0.5, 0.5]})
+    name = "pscale" if what == "radius" else "strength"
+    r = client.post("/v1/render", files=_multipart(doc, _ply_with({name: RADII})))
+    assert r.status_code == 422, r.text
+    body = r.json()
+    assert body["field"] == f"mesh.{what}"
+    assert f"mesh.{what}" in body["message"] and f"'{name}'" in body["message"]
+
+
+@pytest.mark.parametrize(
+    ("mesh_file", "words"),
+    [
+        pytest.param(_ply_with({"pscale": -RADII}), "negative radius", id="ply-negative"),
+        pytest.param(_ply_with({"radius": np.array([0.5, np.nan, 0.5])}), "non-finite",
+                     id="ply-nan-radius"),
+        pytest.param(_npy(np.array([[0.0, np.nan, 0.0]])), "non-finite", id="npy-nan"),
+        pytest.param(_npy(np.zeros((3, 2))), "shape (3, 2)", id="npy-shape"),
+        pytest.param(_npy(np.column_stack([MESH, -RADII])), "negative radius",
+                     id="npy-negative"),
+        pytest.param(_npy(np.zeros((3, 3), complex)), "real numbers", id="npy-complex"),
+        pytest.param(_npy(np.zeros((4, 3)))[:-10], "truncated", id="npy-truncated"),
+        pytest.param(b"PK\x03\x04 broken", "zip", id="npz-broken"),
+    ],
+)
+def test_a_bad_point_file_is_a_422_naming_the_part(
+    client: TestClient, mesh_file: bytes, words: str
+) -> None:
+    r = client.post("/v1/render", files=_multipart(scene(), mesh_file))
+    assert r.status_code == 422, r.text
+    body = r.json()
+    assert body["field"] == "mesh" and body["code"] == "validation_error"
+    assert words in body["message"]
+
+
+def test_the_vertex_limit_holds_for_array_files(client: TestClient) -> None:
+    r = client.post("/v1/render", files=_multipart(scene(), _npy(np.zeros((65, 3)))))
+    assert r.status_code == 422, r.text
+    assert r.json()["field"] == "mesh.vertices" and r.json()["setting"] == "max_vertices"

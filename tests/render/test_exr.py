@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import OpenEXR
 import pytest
 from isomarch.server.render.exr import (
     COMPRESSIONS,
+    REC709_CHROMATICITIES,
     camera_matrices,
     decode_exr,
     encode_exr,
@@ -129,6 +131,59 @@ def test_extra_header_round_trip():
     assert header["isomarch/huge"] == float(2**40)  # not wrapped to int32
     assert header["isomarch/flag"] == 1
     assert header["isomarch/np"] == 2.5
+
+
+def test_software_and_colour_space_in_every_header():
+    data = encode_exr(frame(), CAM)
+    header, _ = decode_exr(data)
+    from importlib.metadata import version
+
+    assert header["software"] == f"isomarch {version('isomarch')}"
+    np.testing.assert_allclose(
+        header["chromaticities"],
+        (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290),  # Rec.709 primaries, D65 white
+        atol=1e-7,
+    )
+    assert header["colorInteropID"] == "lin_rec709_scene"
+    # the library's own reading of the primaries agrees: linear, scene-referred Rec.709
+    assert OpenEXR.chromaticitiesToColorInteropID(header["chromaticities"]) == "lin_rec709_scene"
+    types = attribute_types(data)
+    assert types["software"] == types["colorInteropID"] == "string"
+    assert types["chromaticities"] == "chromaticities"
+    assert "isomarch/job" not in header and "isomarch/frame" not in header
+    assert REC709_CHROMATICITIES[6:] == (0.3127, 0.3290)
+
+
+def test_job_and_frame_in_the_header():
+    data = encode_exr(frame(), CAM, job="j-7f3a", frame=1001,
+                      extra_header={"isomarch/method": "grid"})
+    header, _ = decode_exr(data)
+    assert header["isomarch/job"] == "j-7f3a"
+    assert header["isomarch/frame"] == 1001
+    assert header["isomarch/method"] == "grid"
+    types = attribute_types(data)
+    assert types["isomarch/job"] == "string" and types["isomarch/frame"] == "int"
+    header, _ = decode_exr(encode_exr(frame(), CAM, frame=np.int64(-3)))
+    assert header["isomarch/frame"] == -3 and "isomarch/job" not in header
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error"),
+    [
+        ({"job": ""}, ValueError),
+        ({"job": "a\nb"}, ValueError),
+        ({"job": 12}, TypeError),
+        ({"frame": 1.5}, TypeError),
+        ({"frame": True}, TypeError),
+        ({"frame": 2**31}, ValueError),
+        ({"extra_header": {"software": "other"}}, ValueError),
+        ({"extra_header": {"chromaticities": "x"}}, ValueError),
+        ({"extra_header": {"isomarch/frame": 3}}, ValueError),
+    ],
+)
+def test_job_frame_and_reserved_attributes_are_checked(kwargs, error):
+    with pytest.raises(error):
+        encode_exr(frame(), CAM, **kwargs)
 
 
 @pytest.mark.parametrize("name", sorted(COMPRESSIONS))

@@ -41,3 +41,10 @@ def test_requested_channels_and_header(pocl):
     np.testing.assert_allclose(header["worldToNDC"], w2ndc, atol=1e-6)
     assert header["isomarch/method"] == "grid"
     assert header["isomarch/corners_evaluated"] == frame.stats["corners_evaluated"]
+
+
+def test_a_rendered_frame_names_its_software_and_colour_space(pocl):
+    header, _ = decode_exr(pocl.render(Scene.model_validate(DOC)).to_exr())
+    assert header["software"].startswith("isomarch ")
+    assert header["colorInteropID"] == "lin_rec709_scene"
+    assert len(header["chromaticities"]) == 8
