@@ -26,6 +26,7 @@ from .api.errors import CatchAllMiddleware, install_handlers
 from .api.observe import Metrics, ObserveMiddleware
 from .api.openapi import install_openapi
 from .api.pool import RendererLike, RenderPool
+from .jobs.lock import DataDirLock
 from .jobs.manager import JobManager
 from .jobs.wiring import make_manager
 from .render.scene import Scene
@@ -107,13 +108,23 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         nonlocal lives
-        # A stopped manager has closed its store and does not start again; a second life of
-        # the app (test clients, ASGI fuzzers enter the lifespan more than once) gets a new one
-        # on the same store, which requeues what the last one left running.
-        if lives:
-            service.jobs = _manager()
-        lives += 1
-        manager = service.jobs
+        # One server per data directory (serve took it already; the lock is the process's):
+        # before the job manager starts, whose start requeues the frames left running.
+        lock = DataDirLock(settings.data_dir, port=settings.port).acquire()
+        try:
+            # A stopped manager has closed its store and does not start again; a second life
+            # of the app (test clients, ASGI fuzzers enter the lifespan more than once) gets a
+            # new one on the same store, which requeues what the last one left running.
+            if lives:
+                service.jobs = _manager()
+            lives += 1
+            async with _running(service.jobs):
+                yield
+        finally:
+            lock.release()
+
+    @asynccontextmanager
+    async def _running(manager: JobManager) -> AsyncIterator[None]:
         pool.start()
         if settings.warmup:
             scene = Scene.model_validate(WARMUP_SCENE)

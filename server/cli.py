@@ -73,6 +73,20 @@ def serve(
     except SettingsFileError as exc:
         raise _fail(str(exc)) from None
 
+    # One server per data directory, decided before any start-up work: a second server must
+    # not open the job store, let alone requeue the frames the first one is rendering.
+    from .jobs.lock import DataDirLock, DataDirLocked
+
+    lock = DataDirLock(settings.data_dir, port=settings.port)
+    try:
+        lock.acquire()
+    except DataDirLocked as exc:
+        raise _fail(str(exc), code=1) from None
+    except OSError as exc:
+        raise _fail(
+            f"cannot lock the data directory {settings.data_dir}: {exc.strerror or exc}", code=1
+        ) from None
+
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s"
     )
@@ -88,6 +102,7 @@ def serve(
         log_level=settings.log_level,
         timeout_graceful_shutdown=5,
     )
+    lock.release()
     sys.exit(0)
 
 

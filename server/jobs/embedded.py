@@ -16,6 +16,8 @@ from __future__ import annotations
 import heapq
 import itertools
 import logging
+import os
+import socket
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,6 +26,11 @@ from typing import Any
 from .backend import FrameReport, FrameTask, RendererLike, Report, TaskCancelled, run_task
 
 log = logging.getLogger("isomarch.jobs")
+
+
+def default_worker_prefix() -> str:
+    """'<hostname>-<pid>': what this process's embedded workers are named after."""
+    return f"{socket.gethostname() or 'localhost'}-{os.getpid()}"
 
 
 class LocalBackend:
@@ -35,7 +42,7 @@ class LocalBackend:
         storage_root: Path,
         *,
         cancelled: type[BaseException] | tuple[type[BaseException], ...] = (),
-        name: str = "local",
+        name: str | None = None,
     ) -> None:
         if not renderers:
             raise ValueError("the embedded backend needs at least one renderer")
@@ -43,7 +50,9 @@ class LocalBackend:
         self.storage_root = Path(storage_root)
         extra = cancelled if isinstance(cancelled, tuple) else (cancelled,)
         self.cancelled: tuple[type[BaseException], ...] = (TaskCancelled, *extra)
-        self.name = name
+        #: workers are '<name>-<n>': by default '<hostname>-<pid>', so the workers of two
+        #: servers (on one host or two) never share a name in a frame's record
+        self.name = name if name is not None else default_worker_prefix()
         self._cond = threading.Condition()
         self._heap: list[tuple[int, int, FrameTask]] = []
         self._order = itertools.count()

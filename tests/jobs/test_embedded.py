@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -86,7 +87,8 @@ def test_tasks_run_by_priority_then_submission_and_write_their_file(
         assert stats["sha256"] == hashlib.sha256(data).hexdigest()
         assert stats["wall_s"] >= stats["total_s"] > 0
         assert isinstance(stats["program_cached"], bool)
-    assert {r.worker for r in reports.got} == {"local-0"}
+    # named after this host and process: two servers' workers never share a name
+    assert {r.worker for r in reports.got} == {f"{socket.gethostname()}-{os.getpid()}-0"}
 
 
 def test_a_task_revoked_before_it_starts_never_runs(backends, pocl, tmp_path: Path) -> None:
@@ -153,7 +155,8 @@ def test_two_renderers_render_two_frames_at_once(backends, pocl) -> None:
     a.gate.set()
     b_.gate.set()
     until(lambda: reports.final(0) is not None and reports.final(1) is not None)
-    assert {r.worker for r in reports.got} == {"local-0", "local-1"}
+    prefix = f"{socket.gethostname()}-{os.getpid()}"
+    assert {r.worker for r in reports.got} == {f"{prefix}-0", f"{prefix}-1"}
 
 
 def test_stop_leaves_the_running_task_unreported(tmp_path: Path, pocl) -> None:
