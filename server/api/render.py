@@ -3,7 +3,11 @@
 Both take the same body and refuse the same scenes, so a client can ask check first and know
 that the render will be accepted. The order of the gates is the order of their cost: auth, body
 size and media type while reading, the scene model, the cheap limits (pixels, vertices, march
-steps), then the grid-cell limit from the renderer's estimate, and only then the queue.
+steps), then the grid-cell limit from the renderer's estimate, and only then the queue. The
+render route answers an OpenEXR file or, when Accept ranks image/png higher, a PNG preview of
+the beauty (render.preview); its Accept (406) and ``size`` (422) are checked once the body is
+read, before the queue. :func:`negotiate_image`, :func:`preview_size` and
+:func:`not_acceptable` are for any route that serves frames.
 """
 
 from __future__ import annotations
@@ -387,7 +391,7 @@ def negotiate_image(accept: str | None, offers: tuple[str, ...] = IMAGE_MEDIA_TY
     return best
 
 
-def _preview_size(request: Request) -> int | None:
+def preview_size(request: Request) -> int | None:
     """The ``size`` query parameter: None, or an int in [MIN_SIZE, MAX_SIZE]; else a 422."""
     raw = request.query_params.getlist("size")
     if not raw:
@@ -411,7 +415,7 @@ def _preview_size(request: Request) -> int | None:
     return size
 
 
-def _not_acceptable(accept: str | None) -> ApiError:
+def not_acceptable(accept: str | None) -> ApiError:
     shown = (accept or "")[:80]
     return ApiError(
         406,
@@ -451,8 +455,8 @@ async def render_frame(request: Request, svc: ServiceDep) -> Response:
     # being sent gets the connection reset under the client); size is checked for EXR too
     upload = await read_scene_upload(request, _body_limits(svc))
     if media_type is None:
-        raise _not_acceptable(accept)
-    size = _preview_size(request)
+        raise not_acceptable(accept)
+    size = preview_size(request)
     scene, _ = await _admit(request, svc, shed=True, upload=upload)
 
     def work(renderer: RendererLike, cancel: Deadline) -> tuple[dict[str, Any], bytes, float]:
