@@ -73,8 +73,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         name="dropped-brick",
         file="server/render/engine.py",
-        original="table[ids[alive]] = np.nonzero(alive)[0].astype(np.int32)",
-        replacement="table[ids[alive][:-1]] = np.nonzero(alive)[0][:-1].astype(np.int32)",
+        original="table[ids[stored]] = np.nonzero(stored)[0].astype(np.int32)",
+        replacement="table[ids[stored][:-1]] = np.nonzero(stored)[0][:-1].astype(np.int32)",
         tests=(
             "tests/render/test_engine.py::test_front_keeps_every_brick_the_dense_grid_finds_alive",
         ),
@@ -113,6 +113,60 @@ MUTANTS: list[Mutant] = [
             "tests/kernels/test_bounds.py::test_tightened_box_holds_every_point_above_threshold",
         ),
         why="Renderer._tighten: the tightened box loses its last layer of coarse boxes",
+    ),
+    # the grid's render kernel (issue 9: the first hit, always)
+    Mutant(
+        name="refinement-off",
+        file="kernels/im_entry.cl",
+        original="    if (refine_iters == 0)\n        return th;\n    return im_refine_true(",
+        replacement="    return th;\n    return im_refine_true(",
+        tests=("tests/render/test_engine.py::test_each_falloff_and_noise",),
+        why="im_grid_hit: the interpolant's root is kept, never moved to F's",
+    ),
+    Mutant(
+        name="sign-reset-per-cell",
+        file="kernels/im_entry.cl",
+        original="in = im_cubic_at(k, 1.0f) > 0.0f;",
+        replacement="in = -1;",
+        tests=("tests/render/test_first_hit.py",),
+        why="im_render_grid: the ray forgets its side after each alive cell, so a sign change "
+        "between two cells (the README's exit-surface pixel) is lost",
+    ),
+    Mutant(
+        name="cubic-without-extrema",
+        file="kernels/im_trace.cl",
+        original="float hi = piece == 0 ? e0 : (piece == 1 ? e1 : 1.0f);",
+        replacement="float hi = 1.0f;",
+        tests=("tests/kernels/test_roots.py",),
+        why="im_cubic_first_root: only the cell's end values are compared, so two roots between "
+        "end values of one sign are lost",
+    ),
+    Mutant(
+        name="refine-window-from-segment",
+        file="kernels/im_config.h",
+        original="#define IM_SEARCH_STEP (1.0f / 32.0f)",
+        replacement="#define IM_SEARCH_STEP (1.0f / 4096.0f)",
+        tests=("tests/kernels/test_roots.py",),
+        why="im_refine_true: a search window far smaller than a cell declares a true root "
+        "cells away spurious (the corner-clipping ray)",
+    ),
+    Mutant(
+        name="no-miss-ignores-maybe",
+        file="kernels/im_entry.cl",
+        original="int maybe = ((bm[li >> 5] | bm[2 * IM_MASK_WORDS + (li >> 5)]) & bit) != 0;",
+        replacement="int maybe = (bm[li >> 5] & bit) != 0;",
+        tests=("tests/render/test_no_miss.py",),
+        why="no-miss mode: cells whose corners agree but whose bound admits a crossing are "
+        "skipped, so a blob between lattice corners is lost",
+    ),
+    Mutant(
+        name="lipschitz-quartered",
+        file="kernels/im_segment.cl",
+        original="lam += fabs(sq.x) * 2.0f * sqrt(v.w)",
+        replacement="lam += fabs(sq.x) * 0.5f * sqrt(v.w)",
+        tests=("tests/kernels/test_lipschitz.py",),
+        why="im_lipschitz: a bound a quarter of the slope lets segment tracing step over a "
+        "crossing",
     ),
 ]
 
