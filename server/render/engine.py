@@ -68,8 +68,11 @@ class Frame:
     channels: dict[str, np.ndarray]
     stats: dict[str, Any] = field(default_factory=dict)
 
-    def to_exr(self, compression: str = "zip") -> bytes:
-        """The frame as an OpenEXR file in memory (see exr.encode_exr)."""
+    def to_exr(
+        self, compression: str = "zip", *, job: str | None = None, frame: int | None = None
+    ) -> bytes:
+        """The frame as an OpenEXR file in memory (see exr.encode_exr); a job frame names its
+        job and frame number in the header."""
         from .exr import encode_exr
 
         # Timings vary run to run; leaving them out keeps the file (and its ETag) a function of
@@ -82,7 +85,14 @@ class Frame:
             and not k.endswith("_s")
             and k != "program_cached"
         }
-        return encode_exr(self.channels, self.camera, compression=compression, extra_header=header)
+        return encode_exr(
+            self.channels,
+            self.camera,
+            compression=compression,
+            extra_header=header,
+            job=job,
+            frame=frame,
+        )
 
 
 @dataclass
