@@ -470,6 +470,19 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Error'
+        '507':
+          description: 'Insufficient Storage: the server''s disk (its job store or its frames) is full,
+            so the change could not be written and nothing was changed (code insufficient_storage). Try
+            again after Retry-After seconds; GET /v1/health says ''degraded'' meanwhile.'
+          headers:
+            Retry-After:
+              description: seconds to wait before trying again
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
       requestBody:
         required: true
         description: 'The job document: a scene (the Scene document of POST /v1/render), and ''frames''
@@ -697,6 +710,19 @@ paths:
                 $ref: '#/components/schemas/Error'
         '500':
           description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '507':
+          description: 'Insufficient Storage: the server''s disk (its job store or its frames) is full,
+            so the change could not be written and nothing was changed (code insufficient_storage). Try
+            again after Retry-After seconds; GET /v1/health says ''degraded'' meanwhile.'
+          headers:
+            Retry-After:
+              description: seconds to wait before trying again
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -1006,6 +1032,19 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Error'
+        '507':
+          description: 'Insufficient Storage: the server''s disk (its job store or its frames) is full,
+            so the change could not be written and nothing was changed (code insufficient_storage). Try
+            again after Retry-After seconds; GET /v1/health says ''degraded'' meanwhile.'
+          headers:
+            Retry-After:
+              description: seconds to wait before trying again
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
   /v1/jobs/{job_id}/retry:
     post:
       tags:
@@ -1063,6 +1102,19 @@ paths:
                 $ref: '#/components/schemas/Error'
         '500':
           description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '507':
+          description: 'Insufficient Storage: the server''s disk (its job store or its frames) is full,
+            so the change could not be written and nothing was changed (code insufficient_storage). Try
+            again after Retry-After seconds; GET /v1/health says ''degraded'' meanwhile.'
+          headers:
+            Retry-After:
+              description: seconds to wait before trying again
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -1300,6 +1352,7 @@ components:
           - conflict
           - not_ready
           - not_acceptable
+          - insufficient_storage
           - internal_error
           title: Code
           description: machine-readable error kind
@@ -1495,8 +1548,19 @@ components:
       properties:
         status:
           type: string
-          const: ok
+          enum:
+          - ok
+          - degraded
           title: Status
+          description: '''ok'', or ''degraded'' while something needs an operator: the disk of the job
+            store or of the frames is full (a write failed with no success since) or under min_free_disk_bytes;
+            problems says what. The service still answers reads, and renders.'
+        problems:
+          items:
+            type: string
+          type: array
+          title: Problems
+          description: what makes the status 'degraded', in words (empty when ok)
         version:
           type: string
           title: Version

@@ -23,7 +23,7 @@ from fastapi import FastAPI
 from .api import devices, health, jobs, metrics, render
 from .api.deps import Service
 from .api.errors import CatchAllMiddleware, install_handlers
-from .api.observe import Metrics, ObserveMiddleware
+from .api.observe import HealthStatusMiddleware, Metrics, ObserveMiddleware
 from .api.openapi import install_openapi
 from .api.pool import RendererLike, RenderPool
 from .jobs.lock import DataDirLock
@@ -154,6 +154,7 @@ def create_app(
         app.include_router(module.router)
     install_openapi(app)
     # Last added is outermost: ids and counting see every response, the 500 catch-all included.
+    app.add_middleware(HealthStatusMiddleware, problems=lambda: service.jobs.storage.problems())
     app.add_middleware(CatchAllMiddleware)
     app.add_middleware(ObserveMiddleware, metrics=m)
     return app

@@ -177,6 +177,12 @@ class Settings(BaseSettings):
         "frame's patch changes, re-validated for that frame, plus 24 bytes per mesh vertex for "
         "each distinct mesh, field and render settings the grid-cell estimate runs on",
     )
+    min_free_disk_bytes: Annotated[int, Field(ge=0)] = Field(
+        default=64 * 1024 * 1024,
+        description="GET /v1/health says 'degraded' when the disk of the job store or of the "
+        "frames has less than this free (0: never for free space; a write that finds the disk "
+        "full says so anyway, and is answered 507)",
+    )
     frame_max_failures: Annotated[int, Field(ge=1, le=100)] = Field(
         default=3, description="failed tries (errors, lost workers) before a frame is failed"
     )

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -20,6 +21,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from ..jobs.storage import RETRY_AFTER_S, StorageFull, is_disk_full
 from ..render.prep import UnrenderableScene
 from .schemas import Error, ErrorCode, FieldError
 
@@ -150,8 +152,25 @@ def unrenderable_error(exc: UnrenderableScene) -> ApiError:
     return ApiError(422, "limit_exceeded", str(exc), field=exc.field, limit=exc.limit)
 
 
+def storage_full_error(what: str | None = None) -> ApiError:
+    """The 507 of a write that found the server's disk full: nothing was changed; the client
+    may try again later (Retry-After), once an operator has made room."""
+    thing = what or "the change"
+    return ApiError(
+        507,
+        "insufficient_storage",
+        f"the server's disk is full: {thing} could not be written, and nothing was changed; "
+        f"try again later (an operator must make room)",
+        headers={"Retry-After": str(RETRY_AFTER_S)},
+    )
+
+
 def install_handlers(app: FastAPI) -> None:
     """Route every error path of the app to an Error body."""
+
+    @app.exception_handler(StorageFull)
+    async def _storage_full(request: Request, exc: StorageFull) -> JSONResponse:
+        return error_response(request, storage_full_error(exc.what))
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
@@ -215,6 +234,15 @@ class CatchAllMiddleware:
                           scope.get("path"), rid)
             if started:
                 return  # the client sees a truncated response; nothing else can be done
+            if is_disk_full(sys.exc_info()[1]):  # a write no route expected to fail so
+                err = storage_full_error()
+                _count_error(scope.get("app"), err.body.code)
+                body = err.body.model_copy(update={"request_id": rid})
+                response = JSONResponse(
+                    body.model_dump(mode="json"), status_code=err.status, headers=err.headers
+                )
+                await response(scope, receive, send)
+                return
             _count_error(scope.get("app"), "internal_error")
             body = Error(code="internal_error", message="internal error", request_id=rid)
             response = JSONResponse(body.model_dump(mode="json"), status_code=500)

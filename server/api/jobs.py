@@ -88,6 +88,12 @@ _401 = error_doc(
 )
 _404_JOB = error_doc("No job with that id (or it was deleted).")
 _500 = error_doc("An unexpected error; the body carries only the request id.")
+_507 = error_doc(
+    "Insufficient Storage: the server's disk (its job store or its frames) is full, so the "
+    "change could not be written and nothing was changed (code insufficient_storage). Try "
+    "again after Retry-After seconds; GET /v1/health says 'degraded' meanwhile.",
+    {"Retry-After": header_doc("seconds to wait before trying again", "integer")},
+)
 _LOCATION = {"Location": header_doc("the job's URL, /v1/jobs/{job_id}")}
 
 SUBMIT_REQUEST_BODY: dict[str, Any] = {
@@ -154,6 +160,7 @@ SUBMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
         "refused with code limit_exceeded, that limit and setting."
     ),
     500: _500,
+    507: _507,
 }
 
 _422_ID = error_doc("job_id is not a job id (1 to 64 letters, digits, '_' or '-').")
@@ -240,6 +247,7 @@ CANCEL_RESPONSES: dict[int | str, dict[str, Any]] = {
         "once nothing runs.",
     },
     **JOB_RESPONSES,
+    507: _507,
 }
 
 RETRY_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -249,11 +257,13 @@ RETRY_RESPONSES: dict[int | str, dict[str, Any]] = {
     409: error_doc("The job has no failed or canceled frame to retry."),
     422: _422_ID,
     500: _500,
+    507: _507,
 }
 
 DELETE_RESPONSES: dict[int | str, dict[str, Any]] = {
     204: {"description": "The job is canceled and removed, with its events and its files."},
     **JOB_RESPONSES,
+    507: _507,
 }
 
 

@@ -3,9 +3,11 @@ process) and the middleware that counts requests, assigns request ids and times 
 
 from __future__ import annotations
 
+import json
 import re
 import time
 import uuid
+from collections.abc import Callable
 
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -118,3 +120,62 @@ class ObserveMiddleware:
             self.metrics.requests.labels(method, label, str(status)).inc()
             self.metrics.request_seconds.labels(method, label).observe(time.perf_counter() - t0)
 
+
+
+class HealthStatusMiddleware:
+    """Puts what ``problems()`` says into GET /v1/health's 200 body: ``status: degraded`` and
+    the ``problems`` list (a full or nearly full disk), so that a probe or an operator sees it
+    while the routes that write answer 507. A healthy service's body passes through as is."""
+
+    PATH = "/v1/health"
+
+    def __init__(self, app: ASGIApp, problems: Callable[[], list[str]]) -> None:
+        self.app = app
+        self.problems = problems
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("path") != self.PATH or scope.get("method") not in (
+            "GET",
+            "HEAD",
+        ):
+            await self.app(scope, receive, send)
+            return
+        start: Message | None = None
+        chunks: list[bytes] = []
+
+        async def buffer(message: Message) -> None:
+            nonlocal start
+            if message["type"] == "http.response.start":
+                start = message
+                return
+            if message["type"] != "http.response.body" or start is None:
+                await send(message)
+                return
+            chunks.append(message.get("body", b""))
+            if message.get("more_body", False):
+                return
+            body = self._rewrite(start, b"".join(chunks))
+            await send(start)
+            await send({"type": "http.response.body", "body": body})
+
+        await self.app(scope, receive, buffer)
+
+    def _rewrite(self, start: Message, body: bytes) -> bytes:
+        """The body to send (``start``'s Content-Length set to match)."""
+        if start["status"] != 200:
+            return body
+        try:
+            problems = self.problems()
+        except Exception:  # the health answer never fails for want of its problems
+            problems = ["the service could not look at its disks"]
+        if not problems:
+            return body
+        try:
+            doc = json.loads(body)
+        except ValueError:
+            return body
+        doc["status"] = "degraded"
+        doc["problems"] = [*doc.get("problems", []), *problems]
+        out = json.dumps(doc, separators=(",", ":")).encode()
+        MutableHeaders(scope=start)["Content-Length"] = str(len(out))
+        return out

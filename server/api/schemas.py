@@ -27,6 +27,7 @@ ErrorCode = Literal[
     "conflict",
     "not_ready",
     "not_acceptable",
+    "insufficient_storage",
     "internal_error",
 ]
 
@@ -112,7 +113,15 @@ class JobsHealth(_Body):
 class Health(_Body):
     """Liveness and readiness of the service."""
 
-    status: Literal["ok"]
+    status: Literal["ok", "degraded"] = Field(
+        description="'ok', or 'degraded' while something needs an operator: the disk of the "
+        "job store or of the frames is full (a write failed with no success since) or under "
+        "min_free_disk_bytes; problems says what. The service still answers reads, and renders."
+    )
+    problems: list[str] = Field(
+        default_factory=list,
+        description="what makes the status 'degraded', in words (empty when ok)",
+    )
     version: str
     queue: QueueState
     jobs: JobsHealth

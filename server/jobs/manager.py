@@ -28,6 +28,7 @@ Events (``Event.type``, ``Event.data``):
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -54,6 +55,7 @@ from .states import (
     apply,
     job_state,
 )
+from .storage import FULL_ERRNOS, StorageFull, StorageHealth, is_disk_full
 from .store import FrameRow, JobRow, JobStore
 
 log = logging.getLogger("isomarch.jobs")
@@ -133,6 +135,33 @@ class Event:
     at: float
 
 
+_F = Any
+
+
+def _writes(what: str) -> Callable[[_F], _F]:
+    """A manager method that writes ``what``: a full disk there is :class:`StorageFull` (the
+    HTTP layer's 507), and the manager's :attr:`~JobManager.storage` hears of it; a success
+    tells it the disk has room again."""
+
+    def wrap(fn: _F) -> _F:
+        @functools.wraps(fn)
+        def method(self: JobManager, *args: Any, **kwargs: Any) -> Any:
+            try:
+                out = fn(self, *args, **kwargs)
+            except Exception as exc:
+                if is_disk_full(exc):
+                    self.storage.failed(what)
+                    log.error("%s: the disk is full (%s)", what, exc)
+                    raise StorageFull(what) from exc
+                raise
+            self.storage.ok()
+            return out
+
+        return method
+
+    return wrap
+
+
 class JobManager:
     """Jobs: submit, look at, cancel, retry, delete; frames and events.
 
@@ -154,6 +183,7 @@ class JobManager:
         clock: Callable[[], float] | None = None,
         lookahead: int = 2,
         new_id: Callable[[], str] | None = None,
+        min_free_bytes: int = 0,
     ) -> None:
         if max_failures < 1:
             raise ValueError("max_failures must be at least 1")
@@ -166,6 +196,14 @@ class JobManager:
         self.lookahead = lookahead
         self._new_id = new_id or (lambda: uuid.uuid4().hex)
         self._store = JobStore(Path(store_path))
+        #: the disks' state for GET /v1/health (a full disk, or one under min_free_bytes)
+        self.storage = StorageHealth(
+            {
+                "the job store's disk": Path(store_path).parent,
+                "the frames' disk": self.storage_root,
+            },
+            min_free_bytes=min_free_bytes,
+        )
         # Every write to the store happens under this lock (so reads under it are a
         # consistent snapshot); the condition is notified after each committed change.
         self._lock = threading.RLock()
@@ -217,6 +255,7 @@ class JobManager:
             self._store.close()
 
     # ------------------------------------------------------------------ jobs
+    @_writes("the job")
     def submit(
         self,
         doc: JobDocument,
@@ -291,6 +330,7 @@ class JobManager:
             views = [v for v in views if v.state is state]
         return views[offset : offset + limit]
 
+    @_writes("the cancel")
     def cancel(self, job_id: str) -> JobView:
         """Queued frames are canceled now, running ones at their next cancel poll. A job that
         is already finished (done, failed, canceled) is left as it is."""
@@ -317,6 +357,7 @@ class JobManager:
         log.info("job %s: cancel asked (%d tasks revoked)", job_id, len(revoke))
         return self.get(job_id)
 
+    @_writes("the retry")
     def retry(self, job_id: str) -> JobView:
         """Failed (and canceled) frames go back to the queue; JobConflict if there are none."""
         with self._lock:
@@ -341,6 +382,7 @@ class JobManager:
         self._wake.set()
         return view
 
+    @_writes("the deletion")
     def delete(self, job_id: str) -> None:
         """Cancels, then removes the job, its events and its files."""
         self.cancel(job_id)
@@ -570,6 +612,8 @@ class JobManager:
         key = (report.job_id, report.frame)
         task_key = f"{report.job_id}/{report.frame}/{report.attempt}"
         stray = False
+        if report.kind == "failed" and _disk_full_report(report.error):
+            self.storage.failed("a frame's file")
         with self._lock:
             if not self._active:
                 log.info("report %s %s after stop dropped", task_key, report.kind)
@@ -722,6 +766,11 @@ def frame_spec(scene: Scene) -> str:
     noise = scene.field.noise is not None and scene.field.noise.amplitude > 0
     channels = ",".join(c.value for c in scene.render.channels)
     return f"{scene.field.falloff.value}/noise={int(noise)}/{scene.render.method}/{channels}"
+
+
+def _disk_full_report(error: Any) -> bool:
+    """Whether a worker's failure report is a full disk ('OSError: [Errno 28] ...')."""
+    return isinstance(error, str) and any(f"[Errno {n}]" in error for n in FULL_ERRNOS)
 
 
 def _num(v: Any) -> float | None:

@@ -45,4 +45,5 @@ def make_manager(
         make_backend(settings, renderers, cancelled),
         max_failures=settings.frame_max_failures,
         clock=clock,
+        min_free_bytes=settings.min_free_disk_bytes,
     )
