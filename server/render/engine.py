@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -83,7 +84,7 @@ class Frame:
             if isinstance(v, (int, float, str))
             and not isinstance(v, bool)
             and not k.endswith("_s")
-            and k != "program_cached"
+            and k not in ("program_cached", "grid_cached")
         }
         return encode_exr(
             self.channels,
@@ -108,6 +109,42 @@ class GridState:
     waves: int  # octree levels or breadth-first waves
     corners_dev: cl.Buffer | None
     masks_dev: cl.Buffer | None  # per stored brick: alive-cell bits, then inside-cell bits
+
+
+@dataclass
+class Prepared:
+    """Everything a frame's rays need that the camera does not change: the field in its local
+    frame, the lattice, the vertex bins (uploaded, with the field's kernel arguments) and, for
+    the grid, the prepared grid. Frames that share mesh, field and these render settings share
+    one (Renderer's cache), so a camera-only animation prepares once."""
+
+    prep: P.FieldPrep
+    lat: P.Lattice | None
+    bins: P.Bins | None
+    fargs: list
+    grid: GridState | None
+    nbytes: int  # device memory it holds
+
+
+#: prepared fields kept per Renderer (least recently used first out), and their device bytes
+PREPARED_ENTRIES = 8
+PREPARED_BYTES = 512 << 20
+
+
+def prepared_key(scene: Scene) -> str:
+    """Content key of what :class:`Prepared` depends on: the mesh's arrays, the field, and the
+    render settings that shape the grid and the bins (never the camera or the channels)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for arr in scene.mesh.arrays():
+        h.update(np.ascontiguousarray(arr).tobytes())
+    rs = scene.render
+    # the lattice (and so the bins) follows grid.resolution whatever the method
+    grid = rs.grid.model_dump(exclude={"substeps"})
+    h.update(scene.field.model_dump_json().encode())
+    h.update(repr((rs.method == "grid", grid, rs.tail_cutoff)).encode())
+    return h.hexdigest()
 
 
 def list_devices() -> list[dict[str, str | bool]]:
@@ -166,6 +203,10 @@ class Renderer:
         self.programs = ProgramCache(self.ctx, cache_dir)
         self._lock = threading.Lock()
         self.device_name = f"{self.device.platform.name}: {self.device.name.strip()}"
+        self._prepared: OrderedDict[str, Prepared] = OrderedDict()
+        #: bounds of the prepared-field cache (entries 0: every frame prepares its own)
+        self.prepared_entries = PREPARED_ENTRIES
+        self.prepared_bytes = PREPARED_BYTES
 
     # ---------------------------------------------------------------- buffers and arguments
     def _buf(self, arr: np.ndarray) -> cl.Buffer:
@@ -582,49 +623,22 @@ class Renderer:
         stats["kernel_spec"] = ",".join(spec.defines())
         t = time.perf_counter()
         stats["build_s"] = t - t_start
-        prep = self.field_prep(scene, spec, built)
         cam = scene.camera
         w, h = cam.width, cam.height
-        if prep.empty:
-            stats.update(
-                field_s=time.perf_counter() - t,
-                prep_s=0.0,
-                render_s=0.0,
-                corners_evaluated=0,
-                corners_dense=0,
-            )
-            stats["total_s"] = time.perf_counter() - t_start
-            return Frame(cam, _blank_channels(scene), stats)
-
-        prep, lat, bins, fargs = self._grid_inputs(scene, spec, prep)
-        self.queue.finish()
-        stats["field_s"] = time.perf_counter() - t
-        stats["bin_entries"] = bins.entries
-        stats["bin_bricks"] = bins.bin_bricks
-        stats["vertices"] = int(prep.pos.shape[0])
-
-        t = time.perf_counter()
-        grid = None
-        if spec.method == "grid":
-            grid = self._front(scene, spec, built, fargs, prep, lat, bins, cancel)
-            self.queue.finish()
-            n_alive = int(grid.alive.sum())
-            stats.update(
-                grid_shape="x".join(str(c) for c in lat.cells),
-                cell_size=lat.cell,
-                bricks_dense=int(np.prod(lat.bricks)),
-                front_boxes_tested=grid.visited,
-                bricks_kept=int(grid.kept.shape[0]),
-                bricks_alive=n_alive,
-                front_levels=grid.waves,
-                front=scene.render.grid.front,
-                corners_evaluated=int(grid.kept.shape[0]) * (BRICK + 1) ** 3,
-                corners_dense=lat.dense_corners(),
-                grid_bytes=int(grid.kept.shape[0]) * (BRICK + 1) ** 3 * 4 + grid.table.nbytes,
-            )
+        key = prepared_key(scene)
+        ready = self._prepared.get(key)
+        stats["grid_cached"] = ready is not None
+        if ready is None:
+            ready = self._prepare(scene, spec, built, cancel, stats)
+            self._keep(key, ready)
         else:
-            stats.update(corners_evaluated=0, corners_dense=0)
-        stats["prep_s"] = time.perf_counter() - t
+            self._prepared.move_to_end(key)
+            stats.update(ready_stats(ready, scene), field_s=0.0, prep_s=0.0)
+        prep, lat, bins, fargs, grid = ready.prep, ready.lat, ready.bins, ready.fargs, ready.grid
+        if prep.empty:
+            stats.update(render_s=0.0, total_s=time.perf_counter() - t_start)
+            return Frame(cam, _blank_channels(scene), stats)
+        assert lat is not None
 
         t = time.perf_counter()
         channels = self._trace(scene, spec, built, fargs, prep, lat, grid, cancel)
@@ -632,6 +646,51 @@ class Renderer:
         stats["total_s"] = time.perf_counter() - t_start
         stats["width"], stats["height"] = w, h
         return Frame(cam, channels, stats)
+
+    def _prepare(
+        self,
+        scene: Scene,
+        spec: KernelSpec,
+        built: BuiltProgram,
+        cancel: Callable[[], bool] | None,
+        stats: dict[str, Any],
+    ) -> Prepared:
+        """Stages 1-3 of one frame, timed into stats (field_s, prep_s)."""
+        t = time.perf_counter()
+        prep = self.field_prep(scene, spec, built)
+        if prep.empty:
+            stats.update(field_s=time.perf_counter() - t, prep_s=0.0)
+            ready = Prepared(prep, None, None, [], None, 0)
+            stats.update(ready_stats(ready, scene))
+            return ready
+        prep, lat, bins, fargs = self._grid_inputs(scene, spec, prep)
+        self.queue.finish()
+        stats["field_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        grid = None
+        if spec.method == "grid":
+            grid = self._front(scene, spec, built, fargs, prep, lat, bins, cancel)
+            self.queue.finish()
+        stats["prep_s"] = time.perf_counter() - t
+        nbytes = bins.start.nbytes + bins.vtx.nbytes + bins.vsq.nbytes
+        if grid is not None:
+            k = int(grid.kept.shape[0])
+            nbytes += k * ((BRICK + 1) ** 3 * 4 + 3 * MASK_WORDS * 4) + grid.table.nbytes
+        ready = Prepared(prep, lat, bins, fargs, grid, nbytes)
+        stats.update(ready_stats(ready, scene))
+        return ready
+
+    def _keep(self, key: str, ready: Prepared) -> None:
+        """Caches a prepared field, dropping the least recently used past the bounds (the
+        newest is kept even when it alone is over the byte bound)."""
+        if self.prepared_entries <= 0:
+            return
+        self._prepared[key] = ready
+        while len(self._prepared) > 1 and (
+            len(self._prepared) > self.prepared_entries
+            or sum(r.nbytes for r in self._prepared.values()) > self.prepared_bytes
+        ):
+            self._prepared.popitem(last=False)
 
     # ---------------------------------------------------------------- stage 4: per pixel
     def _trace(
@@ -753,6 +812,36 @@ class Renderer:
         if "cost" in host:
             ch["cost"] = host["cost"]
         return ch
+
+
+def ready_stats(ready: Prepared, scene: Scene) -> dict[str, Any]:
+    """The statistics of a prepared field, the same whether it was just made or cached (they
+    go into the EXR header, which must be a function of the scene alone)."""
+    if ready.prep.empty or ready.lat is None or ready.bins is None:
+        return {"corners_evaluated": 0, "corners_dense": 0}
+    lat, bins, grid = ready.lat, ready.bins, ready.grid
+    out: dict[str, Any] = {
+        "bin_entries": bins.entries,
+        "bin_bricks": bins.bin_bricks,
+        "vertices": int(ready.prep.pos.shape[0]),
+    }
+    if grid is None:
+        out.update(corners_evaluated=0, corners_dense=0)
+        return out
+    out.update(
+        grid_shape="x".join(str(c) for c in lat.cells),
+        cell_size=lat.cell,
+        bricks_dense=int(np.prod(lat.bricks)),
+        front_boxes_tested=grid.visited,
+        bricks_kept=int(grid.kept.shape[0]),
+        bricks_alive=int(grid.alive.sum()),
+        front_levels=grid.waves,
+        front=scene.render.grid.front,
+        corners_evaluated=int(grid.kept.shape[0]) * (BRICK + 1) ** 3,
+        corners_dense=lat.dense_corners(),
+        grid_bytes=int(grid.kept.shape[0]) * (BRICK + 1) ** 3 * 4 + grid.table.nbytes,
+    )
+    return out
 
 
 def _blank_channels(scene: Scene) -> dict[str, np.ndarray]:
