@@ -6,16 +6,23 @@ has one. It never imports the server or OpenCL: what it knows of the service is 
 contract in openapi.yaml.
 
 Exit codes: 0 done; 1 the service answered with an error, or a watched job failed or was
-canceled; 2 bad usage or input the client could check itself (a missing file); 3 the service
-could not be reached.
+canceled; 2 bad usage or bad input: what the client could check itself (a missing file, a mesh
+file of an unknown type, frames in --out that another job wrote) and what the service refused as
+invalid (422: an invalid scene or job document, the same code as ``isomarch-server render``
+gives it; 413: too large); 3 the service could not be reached.
+
+A job id may be given by any unique prefix of it (as ``git`` takes commit ids): an ambiguous
+prefix is an error that lists the jobs it matches.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -30,6 +37,16 @@ app = typer.Typer(
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 TERMINAL = {"done", "failed", "canceled"}
+
+#: mesh files the service reads (it tells them apart by their contents: anything that is not
+#: PLY, NPY or NPZ is read as OBJ, so the client refuses other names before uploading)
+MESH_SUFFIXES = (".obj", ".ply", ".npy", ".npz")
+
+#: a job id argument: the whole id, or any unique prefix of it
+JobIdArg = Annotated[str, typer.Argument(help="job id (or a unique prefix of it)")]
+
+#: statuses that mean the input itself was refused: exit 2, as the local command does
+INPUT_REFUSED = {413, 422}
 
 #: tests hand in a client bound to an in-process app (httpx.Client or Starlette's TestClient)
 _client_factory: Any = None
@@ -78,8 +95,48 @@ def _call(method: str, path: str, **kw: Any) -> httpx.Response:
     except httpx.TransportError as exc:
         raise _fail(f"cannot reach the service at {ctx.server}: {exc}", 3) from None
     if r.status_code >= 400:
-        raise _fail(_error_text(r), 1)
+        raise _fail(_error_text(r), 2 if r.status_code in INPUT_REFUSED else 1)
     return r
+
+
+def _job_ids(prefix: str) -> list[str]:
+    """Ids of every job that start with ``prefix`` (the list, page by page)."""
+    found: list[str] = []
+    offset = 0
+    while True:
+        body = _call("GET", "/v1/jobs", params={"limit": 1000, "offset": offset}).json()
+        page = body.get("jobs", []) if isinstance(body, dict) else []
+        found += [j["id"] for j in page if str(j.get("id", "")).startswith(prefix)]
+        if len(page) < 1000:
+            return found
+        offset += len(page)
+
+
+def _job(job_id: str) -> dict[str, Any]:
+    """The job ``job_id`` names: the job of that id, or the one job whose id starts with it."""
+    try:
+        with _http() as c:
+            r = c.get(f"/v1/jobs/{job_id}")
+    except httpx.TransportError as exc:
+        raise _fail(f"cannot reach the service at {ctx.server}: {exc}", 3) from None
+    if r.status_code not in (404, 422):
+        if r.status_code >= 400:
+            raise _fail(_error_text(r), 1)
+        return r.json()
+    matches = _job_ids(job_id) if job_id else []
+    if len(matches) == 1:
+        return _call("GET", f"/v1/jobs/{matches[0]}").json()
+    if not matches:
+        raise _fail(f"HTTP 404 not_found: no job {job_id!r} (and no job id starts with it)", 1)
+    shown = ", ".join(matches[:10])
+    if len(matches) > 10:
+        shown += f" and {len(matches) - 10} more"
+    raise _fail(f"job id prefix {job_id!r} is ambiguous: it matches {shown}", 2)
+
+
+def _resolve(job_id: str) -> str:
+    """The whole id of the job ``job_id`` names (see :func:`_job`)."""
+    return str(_job(job_id)["id"])
 
 
 def _read_json(path: Path, what: str) -> dict[str, Any]:
@@ -102,6 +159,18 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def _version(value: bool) -> None:
+    if not value:
+        return
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        typer.echo(f"isomarch {version('isomarch')}")
+    except PackageNotFoundError:  # pragma: no cover - a bare source tree
+        typer.echo("isomarch (version unknown: not installed)")
+    raise typer.Exit(0)
+
+
 @app.callback()
 def _root(
     server: Annotated[
@@ -111,9 +180,34 @@ def _root(
         str | None, typer.Option(envvar="ISOMARCH_TOKEN", help="bearer token, if it has one")
     ] = None,
     timeout: Annotated[float, typer.Option(help="seconds to wait for a response")] = 300.0,
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="print the version and exit"
+        ),
+    ] = False,
 ) -> None:
     """isomarch client."""
     ctx.server, ctx.token, ctx.timeout = server.rstrip("/"), token, timeout
+
+
+def _mesh_part(mesh: Path) -> tuple[str, bytes, str]:
+    if mesh.suffix.lower() not in MESH_SUFFIXES:
+        raise _fail(
+            f"mesh {mesh}: unknown mesh file type {mesh.suffix or '(no extension)'!r}: the "
+            f"service reads {', '.join(MESH_SUFFIXES)} (convert an STL or other mesh to PLY "
+            "or OBJ first)",
+            2,
+        )
+    try:
+        data = mesh.read_bytes()
+    except OSError as exc:
+        raise _fail(f"cannot read mesh {mesh}: {exc.strerror}", 2) from None
+    return (mesh.name, data, "application/octet-stream")
+
+
+def _split_channels(values: list[str]) -> list[str]:
+    return [c.strip() for v in values for c in v.split(",") if c.strip()]
 
 
 @app.command()
@@ -121,21 +215,45 @@ def render(
     scene: Annotated[Path, typer.Argument(help="scene document (JSON)")],
     output: Annotated[Path, typer.Option("-o", "--output", help="EXR file to write")],
     mesh: Annotated[
-        Path | None, typer.Option(help="OBJ or PLY file whose vertices replace mesh.vertices")
+        Path | None,
+        typer.Option(help="OBJ, PLY, NPY or NPZ file whose points replace mesh.vertices"),
+    ] = None,
+    width: Annotated[int | None, typer.Option(help="camera.width, in pixels")] = None,
+    height: Annotated[int | None, typer.Option(help="camera.height, in pixels")] = None,
+    method: Annotated[
+        str | None, typer.Option(help="render.method: grid, march or segment")
+    ] = None,
+    channels: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="render.channels beyond R, G, B, A, Z: N, P, T, cost (comma separated, or "
+            "the option repeated)"
+        ),
     ] = None,
 ) -> None:
-    """Render one frame on the service and write its EXR."""
+    """Render one frame on the service and write its EXR (the options override the scene's
+    own values)."""
     doc = _read_json(scene, "scene")
+    camera = doc.get("camera") if isinstance(doc.get("camera"), dict) else None
+    if width is not None or height is not None:
+        camera = doc["camera"] = dict(camera or {})
+        if width is not None:
+            camera["width"] = width
+        if height is not None:
+            camera["height"] = height
+    if method is not None or channels:
+        settings = doc.get("render") if isinstance(doc.get("render"), dict) else {}
+        settings = doc["render"] = dict(settings)
+        if method is not None:
+            settings["method"] = method
+        if channels:
+            settings["channels"] = _split_channels(channels)
     if mesh is None:
         r = _call("POST", "/v1/render", json=doc)
     else:
-        try:
-            data = mesh.read_bytes()
-        except OSError as exc:
-            raise _fail(f"cannot read mesh {mesh}: {exc.strerror}", 2) from None
         files = {
             "scene": (None, json.dumps(doc), "application/json"),
-            "mesh": (mesh.name, data, "application/octet-stream"),
+            "mesh": _mesh_part(mesh),
         }
         r = _call("POST", "/v1/render", files=files)
     _write_atomic(output, r.content)
@@ -153,6 +271,13 @@ def check(scene: Annotated[Path, typer.Argument(help="scene document (JSON)")]) 
     typer.echo(json.dumps(r.json(), indent=2))
 
 
+def _shown_state(job: dict[str, Any]) -> str:
+    """The job's state; 'canceling' once a cancel is taken and frames still run."""
+    if job.get("state") not in TERMINAL and job.get("cancel_requested"):
+        return "canceling"
+    return str(job.get("state"))
+
+
 def _job_line(job: dict[str, Any]) -> str:
     counts = job.get("counts") or {}
     done = counts.get("done", 0)
@@ -160,7 +285,7 @@ def _job_line(job: dict[str, Any]) -> str:
     running = job.get("state") not in TERMINAL
     eta_s = f", about {eta:.0f} s left" if running and isinstance(eta, (int, float)) else ""
     return (
-        f"{job['id']}  {job['state']:<8}  {done}/{job.get('frame_count', '?')} frames"
+        f"{job['id']}  {_shown_state(job):<8}  {done}/{job.get('frame_count', '?')} frames"
         f"{eta_s}  {job.get('name', '')}"
     )
 
@@ -195,21 +320,93 @@ def list_jobs(
         typer.echo(_job_line(job))
 
 
-@app.command()
-def status(job_id: Annotated[str, typer.Argument(help="job id")]) -> None:
-    """Show a job and its frames' states (JSON)."""
-    typer.echo(json.dumps(_call("GET", f"/v1/jobs/{job_id}").json(), indent=2))
+def _when(t: Any) -> str:
+    """Unix seconds as local time, 'YYYY-MM-DD HH:MM:SS'; '-' for none."""
+    if not isinstance(t, (int, float)):
+        return "-"
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+
+
+def _secs(v: Any) -> str:
+    return f"{v:.2f} s" if isinstance(v, (int, float)) else "-"
+
+
+#: frames listed one by one by `status` (more: only those not done, unless --frames)
+STATUS_FRAMES = 50
+
+
+def _status_text(job: dict[str, Any], all_frames: bool) -> str:
+    counts = job.get("counts") or {}
+    timings = job.get("timings") or {}
+    lines = [
+        f"job       {job['id']}",
+        f"name      {job.get('name', '')}",
+        f"state     {_shown_state(job)}  ({counts.get('done', 0)}/{job.get('frame_count', '?')} "
+        "done; " + ", ".join(f"{counts.get(k, 0)} {k}" for k in
+                             ("queued", "running", "failed", "canceled")) + ")",
+        f"priority  {job.get('priority', 0)}",
+        f"created   {_when(timings.get('created_at'))}",
+        f"started   {_when(timings.get('started_at'))}",
+        f"finished  {_when(timings.get('finished_at'))}",
+        f"elapsed   {_secs(timings.get('elapsed_s'))}",
+    ]
+    eta = job.get("eta_s")
+    if job.get("state") not in TERMINAL and isinstance(eta, (int, float)):
+        lines.append(f"eta       about {eta:.0f} s")
+    frames = job.get("frames") or []
+    shown = frames if all_frames or len(frames) <= STATUS_FRAMES else [
+        f for f in frames if f.get("state") != "done"
+    ]
+    if shown:
+        lines.append("frames:")
+        lines.append("  frame  state     tries  worker                render    finished")
+    for f in shown:
+        lines.append(
+            f"  {f['frame']:>5}  {f.get('state', ''):<8}  {f.get('attempts', 0):>5}  "
+            f"{(f.get('worker') or '-'):<20}  {_secs(f.get('render_s')):>8}  "
+            f"{_when(f.get('finished_at'))}"
+        )
+        if f.get("error"):
+            lines.append(f"         error: {f['error']}")
+    if len(shown) < len(frames):
+        lines.append(
+            f"  ({len(frames) - len(shown)} done frames not listed: --frames lists every "
+            "frame, --json gives the job as the service does)"
+        )
+    return "\n".join(lines)
 
 
 @app.command()
-def watch(job_id: Annotated[str, typer.Argument(help="job id")]) -> None:
+def status(
+    job_id: JobIdArg,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="the job resource as the service gives it (raw JSON)")
+    ] = False,
+    all_frames: Annotated[
+        bool, typer.Option("--frames", help="list every frame, done ones too")
+    ] = False,
+) -> None:
+    """Show a job: its state, times (local time) and frames."""
+    job = _job(job_id)
+    if as_json:
+        typer.echo(json.dumps(job, indent=2))
+    else:
+        typer.echo(_status_text(job, all_frames))
+
+
+@app.command()
+def watch(job_id: JobIdArg) -> None:
     """Follow a job's events with a progress bar until it ends (exit 1 if it did not finish)."""
     from httpx_sse import connect_sse
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-    job = _call("GET", f"/v1/jobs/{job_id}").json()
+    job = _job(job_id)
+    job_id = job["id"]
     total = int(job.get("frame_count") or 0)
     state = job["state"]
+    # The bar counts distinct done frames: the event log is replayed from its start (and again
+    # after a reconnect), so a frame.done of a frame already counted must not count twice.
+    done = {f["frame"] for f in job.get("frames", []) if f.get("state") == "done"}
     last_id: str | None = None
     with Progress(
         "[progress.description]{task.description}",
@@ -219,7 +416,7 @@ def watch(job_id: Annotated[str, typer.Argument(help="job id")]) -> None:
         transient=False,
     ) as bar:
         task = bar.add_task(job.get("name", job_id), total=total)
-        bar.update(task, completed=(job.get("counts") or {}).get("done", 0))
+        bar.update(task, completed=len(done))
         while state not in TERMINAL:
             headers = {"Last-Event-ID": last_id} if last_id else {}
             try:
@@ -232,8 +429,9 @@ def watch(job_id: Annotated[str, typer.Argument(help="job id")]) -> None:
                     for ev in source.iter_sse():
                         last_id = ev.id or last_id
                         data = ev.json() if ev.data else {}
-                        if ev.event == "frame.done":
-                            bar.advance(task)
+                        if ev.event == "frame.done" and isinstance(data.get("frame"), int):
+                            done.add(data["frame"])
+                            bar.update(task, completed=len(done))
                         elif ev.event == "job":
                             state = data.get("state", state)
                             if state in TERMINAL:
@@ -242,52 +440,111 @@ def watch(job_id: Annotated[str, typer.Argument(help="job id")]) -> None:
                 raise _fail(f"lost the service at {ctx.server}: {exc}", 3) from None
             if state not in TERMINAL:  # the stream ended early: look, then resume after last_id
                 state = _call("GET", f"/v1/jobs/{job_id}").json()["state"]
-    job = _call("GET", f"/v1/jobs/{job_id}").json()
+        job = _call("GET", f"/v1/jobs/{job_id}").json()
+        done = {f["frame"] for f in job.get("frames", []) if f.get("state") == "done"}
+        bar.update(task, completed=len(done))
     typer.echo(_job_line(job))
     if job["state"] != "done":
         raise typer.Exit(1)
 
 
+def _sha256(path: Path) -> str | None:
+    try:
+        with path.open("rb") as fh:
+            return hashlib.file_digest(fh, "sha256").hexdigest()
+    except OSError:
+        return None
+
+
 @app.command()
 def fetch(
-    job_id: Annotated[str, typer.Argument(help="job id")],
+    job_id: JobIdArg,
     out_dir: Annotated[Path, typer.Option("-o", "--out", help="directory for the frames")],
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite",
+            help="replace files in --out that are not this job's frames (another job's, an "
+            "older render); without it such files stop the fetch before anything is written",
+        ),
+    ] = False,
 ) -> None:
-    """Download a job's finished frames as OUT/frame_NNNNNN.exr (skips those already there)."""
-    job = _call("GET", f"/v1/jobs/{job_id}").json()
-    got = 0
-    for f in job.get("frames", []):
-        if f["state"] != "done":
-            continue
+    """Download a job's finished frames as OUT/frame_NNNNNN.exr, each checked against the
+    SHA-256 the service gives for it. A file already there that is this job's frame (same
+    SHA-256) is kept; one that is not is refused (exit 2), or replaced with --overwrite."""
+    job = _job(job_id)
+    job_id = job["id"]
+    done = [f for f in job.get("frames", []) if f["state"] == "done"]
+    todo: list[tuple[dict[str, Any], Path]] = []
+    foreign: list[Path] = []
+    kept = 0
+    for f in done:
         path = out_dir / f"frame_{f['frame']:06d}.exr"
         if path.exists():
-            continue
+            if f.get("sha256") and _sha256(path) == f["sha256"]:
+                kept += 1
+                continue
+            foreign.append(path)
+        todo.append((f, path))
+    if foreign and not overwrite:
+        first = ", ".join(str(p) for p in foreign[:3])
+        more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+        raise _fail(
+            f"{len(foreign)} file(s) in {out_dir} are not frames of job {job_id} (their "
+            f"SHA-256 differs): {first}{more}; nothing was written. Use another --out, or "
+            "--overwrite to replace them",
+            2,
+        )
+    got = 0
+    for f, path in todo:
         r = _call("GET", f"/v1/jobs/{job_id}/frames/{f['frame']}")
+        digest = hashlib.sha256(r.content).hexdigest()
+        if f.get("sha256") and digest != f["sha256"]:
+            raise _fail(
+                f"frame {f['frame']}: the download's SHA-256 {digest} is not the job's "
+                f"{f['sha256']}; not written (fetch again)",
+                1,
+            )
         _write_atomic(path, r.content)
         got += 1
-    typer.echo(f"{got} frame(s) written to {out_dir}")
-
-
-def _action(verb: str, job_id: str) -> None:
-    r = _call("POST", f"/v1/jobs/{job_id}/{verb}")
-    typer.echo(_job_line(r.json()))
+    replaced = f", {len(foreign)} replaced" if foreign else ""
+    kept_s = f", {kept} already there" if kept else ""
+    typer.echo(f"{got} frame(s) written to {out_dir}{replaced}{kept_s}")
 
 
 @app.command()
-def cancel(job_id: Annotated[str, typer.Argument(help="job id")]) -> None:
-    """Cancel a job: queued frames at once, running ones at their next cancel poll."""
-    _action("cancel", job_id)
+def cancel(
+    job_id: JobIdArg,
+    wait: Annotated[
+        float,
+        typer.Option(
+            help="seconds to wait for the running frames to stop, so that the state printed "
+            "is the one after the cancel (0: print at once; 'canceling' until they stop)"
+        ),
+    ] = 30.0,
+) -> None:
+    """Cancel a job: queued frames at once, running ones at their next cancel poll; prints the
+    job's state after the cancel."""
+    job_id = _resolve(job_id)
+    job = _call("POST", f"/v1/jobs/{job_id}/cancel").json()
+    deadline = time.monotonic() + max(0.0, wait)
+    while job["state"] not in TERMINAL and time.monotonic() < deadline:
+        time.sleep(0.2)
+        job = _call("GET", f"/v1/jobs/{job_id}").json()
+    typer.echo(_job_line(job))
 
 
 @app.command()
-def retry(job_id: Annotated[str, typer.Argument(help="job id")]) -> None:
-    """Queue a job's failed frames again."""
-    _action("retry", job_id)
+def retry(job_id: JobIdArg) -> None:
+    """Queue a job's failed and canceled frames again (done frames are kept)."""
+    job_id = _resolve(job_id)
+    typer.echo(_job_line(_call("POST", f"/v1/jobs/{job_id}/retry").json()))
 
 
 @app.command()
-def delete(job_id: Annotated[str, typer.Argument(help="job id")]) -> None:
+def delete(job_id: JobIdArg) -> None:
     """Delete a job and its frames."""
+    job_id = _resolve(job_id)
     _call("DELETE", f"/v1/jobs/{job_id}")
     typer.echo(f"{job_id} deleted")
 

@@ -54,10 +54,11 @@ def test_check_prints_the_cost(server, tmp_path):
     assert "cells_dense" in res.output or "grid" in res.output
 
 
-def test_a_refused_scene_prints_field_and_limit_and_exits_1(server, tmp_path):
+def test_a_refused_scene_prints_field_and_limit_and_exits_2(server, tmp_path):
+    # 2, as `isomarch-server render` exits for the same invalid scene (issue 13 point 7)
     res = run(server, "render", str(write(tmp_path, scene(**{"camera.width": 0}))),
               "-o", str(tmp_path / "x.exr"))
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "HTTP 422" in res.output and "camera.width" in res.output
     assert not (tmp_path / "x.exr").exists()
     assert "Traceback" not in res.output
@@ -115,7 +116,7 @@ def test_submit_wait_fetch_a_job(server, tmp_path):
         decode_exr(direct.content)[1]["Z"].tobytes()
     listed = run(server, "jobs", "--state", "done")
     assert job_id in listed.output
-    shown = run(server, "status", job_id)
+    shown = run(server, "status", job_id, "--json")
     assert json.loads(shown.output)["state"] == "done"
     assert run(server, "delete", job_id).exit_code == 0
     gone = run(server, "status", job_id)
@@ -125,7 +126,7 @@ def test_submit_wait_fetch_a_job(server, tmp_path):
 def test_a_bad_frame_is_named_before_anything_renders(server, tmp_path):
     doc = {"scene": SCENE, "frames": [{}, {}, {"camera": {"width": -4}}]}
     res = run(server, "submit", str(write(tmp_path, doc, "job.json")))
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "HTTP 422" in res.output and "frame 2" in res.output, res.output
 
 
