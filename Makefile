@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: openapi run test test-slow test-all bench bench-jobs bench-cache report report-smoke mutants lint clean venv
+.PHONY: profile openapi run test test-slow test-all bench bench-jobs bench-cache report report-smoke mutants lint clean venv
 
 venv: $(STAMP)
 
@@ -34,6 +34,10 @@ bench: $(STAMP)
 # a 100-frame job through the embedded queue, 1 and 2 workers, against a plain loop (issue 5)
 bench-jobs: $(STAMP)
 	$(PY) bench/bench_jobs.py
+
+# where a frame's time goes, by stage and kernel: make profile SCENE=scene.json [ARGS=--no-miss]
+profile: $(STAMP)
+	$(PY) bench/profile.py $(SCENE) $(ARGS)
 
 # a camera-only job with the prepared-field cache against re-preparing every frame (issue 11)
 bench-cache: $(STAMP)

@@ -199,7 +199,12 @@ class Renderer:
     def __init__(self, device: str | None = None, cache_dir: str | None = None) -> None:
         self.device = _choose_device(device)
         self.ctx = cl.Context([self.device])
-        self.queue = cl.CommandQueue(self.ctx)
+        # profiling events time each kernel of a frame (stats["kernel_s"]); PoCL's cost is a
+        # pair of timestamps per launch
+        self.queue = cl.CommandQueue(
+            self.ctx, properties=cl.command_queue_properties.PROFILING_ENABLE
+        )
+        self._events: list[tuple[str, cl.Event]] = []
         self.programs = ProgramCache(self.ctx, cache_dir)
         self._lock = threading.Lock()
         self.device_name = f"{self.device.platform.name}: {self.device.name.strip()}"
@@ -251,6 +256,26 @@ class Renderer:
             ]
         return args
 
+    def _launch(self, built: BuiltProgram, name: str, size: tuple[int, ...], *args) -> cl.Event:
+        """Enqueues kernel ``name`` over ``size`` work-items; its event is kept for the frame's
+        per-kernel times."""
+        ev = built.kernels[name](self.queue, size, None, *args)
+        self._events.append((name, ev))
+        return ev
+
+    def _kernel_times(self) -> dict[str, float]:
+        """Seconds each kernel ran since the last call (from the profiling events), and the
+        number of launches, by kernel name; the events are then dropped."""
+        out: dict[str, float] = {}
+        for name, ev in self._events:
+            try:
+                s = (ev.profile.end - ev.profile.start) * 1e-9
+            except cl.Error:  # a device that does not profile: no time rather than a failure
+                continue
+            out[name] = out.get(name, 0.0) + s
+        self._events.clear()
+        return out
+
     # ---------------------------------------------------------------- stage 1: field bounds
     def _classify(
         self,
@@ -266,10 +291,10 @@ class Renderer:
         b4[:, :3] = bricks
         out = np.empty(n, dtype=np.uint8)
         out_dev = self._out(n)
-        built.kernels["im_classify_bricks"](
-            self.queue,
+        self._launch(
+            built,
+            "im_classify_bricks",
             (n,),
-            None,
             *fargs,
             self._buf(b4),
             np.int32(n),
@@ -502,10 +527,10 @@ class Renderer:
             b4 = np.zeros((k, 4), dtype=np.int32)
             b4[:, :3] = kept
             corners_dev = self._out(4 * k * ncorn)
-            built.kernels["im_eval_corners"](
-                self.queue,
+            self._launch(
+                built,
+                "im_eval_corners",
                 (k * ncorn,),
-                None,
                 *fargs,
                 self._buf(b4),
                 np.int32(k),
@@ -515,18 +540,18 @@ class Renderer:
             alive_dev = self._out(k)
             sets = 3 if built.spec.no_miss else 2
             masks_dev = self._out(4 * k * sets * MASK_WORDS)
-            built.kernels["im_alive_bricks"](
-                self.queue, (k,), None, corners_dev, np.int32(k), alive_dev, masks_dev
+            self._launch(
+                built, "im_alive_bricks", (k,), corners_dev, np.int32(k), alive_dev, masks_dev
             )
             alive8 = np.empty(k, dtype=np.uint8)
             cl.enqueue_copy(self.queue, alive8, alive_dev)
             alive = alive8 == 1
             stored = alive
             if built.spec.no_miss:
-                built.kernels["im_maybe_cells"](
-                    self.queue,
+                self._launch(
+                    built,
+                    "im_maybe_cells",
                     (k * BRICK**3,),
-                    None,
                     *fargs,
                     self._buf(b4),
                     np.int32(k),
@@ -571,6 +596,7 @@ class Renderer:
             prep, lat, bins, fargs = self._grid_inputs(scene, spec, prep)
             grid = self._front(scene, spec, built, fargs, prep, lat, bins, cancel)
             self.queue.finish()
+            self._events.clear()
             return prep, grid
 
     def estimate(self, scene: Scene) -> dict[str, Any]:
@@ -615,6 +641,7 @@ class Renderer:
 
     def _render(self, scene: Scene, cancel: Callable[[], bool] | None) -> Frame:
         t_start = time.perf_counter()
+        self._events.clear()  # those of a cancelled frame, or of prepare_grid
         stats: dict[str, Any] = {"device": self.device_name, "method": scene.render.method}
         spec = KernelSpec.for_scene(scene)
         n_before = len(self.programs)
@@ -634,7 +661,7 @@ class Renderer:
         else:
             self._prepared.move_to_end(key)
             stats.update(ready_stats(ready, scene), field_s=0.0, prep_s=0.0)
-        prep, lat, bins, fargs, grid = ready.prep, ready.lat, ready.bins, ready.fargs, ready.grid
+        prep, lat, fargs, grid = ready.prep, ready.lat, ready.fargs, ready.grid
         if prep.empty:
             stats.update(render_s=0.0, total_s=time.perf_counter() - t_start)
             return Frame(cam, _blank_channels(scene), stats)
@@ -643,6 +670,7 @@ class Renderer:
         t = time.perf_counter()
         channels = self._trace(scene, spec, built, fargs, prep, lat, grid, cancel)
         stats["render_s"] = time.perf_counter() - t
+        stats["kernel_s"] = self._kernel_times()
         stats["total_s"] = time.perf_counter() - t_start
         stats["width"], stats["height"] = w, h
         return Frame(cam, channels, stats)
@@ -736,7 +764,7 @@ class Renderer:
             outs["cost"] = self._out(4 * npix)
         if spec.method == "grid":
             assert grid is not None
-            kern = built.kernels["im_render_grid"]
+            kern = "im_render_grid"
             corners = grid.corners_dev if grid.corners_dev is not None else self._out(4)
             masks = grid.masks_dev if grid.masks_dev is not None else self._out(4)
             method_args = [
@@ -750,7 +778,7 @@ class Renderer:
                 np.float32(rs.z_background),
             ]
         elif spec.method == "segment":
-            kern = built.kernels["im_render_segment"]
+            kern = "im_render_segment"
             h_min = float(np.max(prep.box_hi)) / rs.segment.resolution
             method_args = [
                 _f4(lat.extent),
@@ -761,7 +789,7 @@ class Renderer:
                 np.float32(rs.z_background),
             ]
         else:
-            kern = built.kernels["im_render_march"]
+            kern = "im_render_march"
             step = float(np.max(prep.box_hi)) / rs.march.steps
             method_args = [
                 _f4(lat.extent),
@@ -780,7 +808,8 @@ class Renderer:
                 raise RenderCancelled("cancelled during rendering")
             nrows = min(rows, h - row0)
             cam_args[2] = np.int32(row0)
-            ev = kern(self.queue, (w, nrows), None, *fargs, *cam_args, *method_args, *outs.values())
+            ev = self._launch(built, kern, (w, nrows), *fargs, *cam_args, *method_args,
+                              *outs.values())
             if in_flight is not None:
                 in_flight.wait()
             in_flight = ev
