@@ -281,6 +281,9 @@ def main() -> None:
     out = args.out or Path("bench/results/tmp/grid-quick.json" if args.quick
                            else "bench/results/grid.json")
     renderer = Renderer()
+    # every timed run prepares its own field and grid, as a single frame does: the
+    # renderer's prepared-field cache would time repeated renders without their prep
+    renderer.prepared_entries = 0
     print(f"device: {renderer.device_name}; {w}x{h}; {args.repeat} timed run(s) after one "
           "warm-up run, both methods", flush=True)
     scenes = [

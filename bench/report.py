@@ -1119,6 +1119,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{time.perf_counter() - t_start:6.0f}s] {msg}", flush=True)
 
     renderer = Renderer(device=args.device)
+    # every timed run prepares its own field and grid, as a single frame does: the
+    # renderer's prepared-field cache would time repeated renders without their prep
+    renderer.prepared_entries = 0
     report: dict[str, Any] = {"meta": meta(renderer, args), "cases": [], "flicker": [],
                               "film": []}
     m = report["meta"]
