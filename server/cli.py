@@ -7,6 +7,7 @@ a bad setting or a missing device ends it at once with a message that names the 
 from __future__ import annotations
 
 import logging
+import logging.config
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -38,6 +39,51 @@ def _settings_error(exc: ValidationError) -> str:
         env = f" (ISOMARCH_{name.upper()})" if e["loc"] else ""
         lines.append(f"  {name}{env}: {e['msg']}")
     return "\n".join(lines)
+
+
+#: every line the server logs: when (local time, milliseconds), how bad, which logger, what
+LOG_FORMAT = "%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s"
+LOG_DATEFMT = "%Y-%m-%d %H:%M:%S"
+
+
+def logging_config(level: str) -> dict[str, object]:
+    """The logging of `serve`: the service's loggers and uvicorn's (its access log too), each
+    line with a timestamp, on stderr."""
+    level = level.upper()
+    return {
+        "version": 1,
+        "disable_existing_loggers": False,
+        "formatters": {
+            "default": {"format": LOG_FORMAT, "datefmt": LOG_DATEFMT},
+            "access": {
+                "()": "uvicorn.logging.AccessFormatter",
+                "fmt": LOG_FORMAT.replace(
+                    "%(message)s",
+                    '%(client_addr)s - "%(request_line)s" %(status_code)s',
+                ),
+                "datefmt": LOG_DATEFMT,
+                "use_colors": False,
+            },
+        },
+        "handlers": {
+            "default": {
+                "class": "logging.StreamHandler",
+                "formatter": "default",
+                "stream": "ext://sys.stderr",
+            },
+            "access": {
+                "class": "logging.StreamHandler",
+                "formatter": "access",
+                "stream": "ext://sys.stderr",
+            },
+        },
+        "loggers": {
+            "uvicorn": {"handlers": ["default"], "level": level, "propagate": False},
+            "uvicorn.error": {"level": level},
+            "uvicorn.access": {"handlers": ["access"], "level": level, "propagate": False},
+        },
+        "root": {"handlers": ["default"], "level": level},
+    }
 
 
 @app.command()
@@ -87,9 +133,8 @@ def serve(
             f"cannot lock the data directory {settings.data_dir}: {exc.strerror or exc}", code=1
         ) from None
 
-    logging.basicConfig(
-        level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s"
-    )
+    log_config = logging_config(settings.log_level)
+    logging.config.dictConfig(log_config)
     try:
         api = create_app(settings)
     except Exception as exc:  # no device, no platform, a kernel that does not build
@@ -100,6 +145,7 @@ def serve(
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
+        log_config=log_config,
         timeout_graceful_shutdown=5,
     )
     lock.release()

@@ -8,6 +8,7 @@ the request id and answered with that id only.
 
 from __future__ import annotations
 
+import hmac
 import logging
 import math
 import sys
@@ -19,6 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from ..jobs.storage import RETRY_AFTER_S, StorageFull, is_disk_full
@@ -182,26 +184,117 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _request_validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = [
-            FieldError(
-                field=field_name(e.get("loc", ())),
-                message=str(e.get("msg", "invalid")),
-                type=str(e.get("type", "invalid")),
+        errors = []
+        for e in exc.errors():
+            ctx = e.get("ctx") or {}
+            limit = next((ctx[k] for k in _LIMIT_KEYS if k in ctx and k != "expected"), None)
+            errors.append(
+                FieldError(
+                    field=parameter_name(e.get("loc", ())),
+                    message=str(e.get("msg", "invalid")),
+                    type=str(e.get("type", "invalid")),
+                    limit=_json_safe_limit(limit),
+                )
             )
-            for e in exc.errors()
-        ]
         first = errors[0] if errors else FieldError(field=None, message="invalid", type="x")
+        where = f"{first.field}: " if first.field else ""
         return error_response(
             request,
-            ApiError(422, "validation_error", first.message, field=first.field, errors=errors),
+            ApiError(
+                422,
+                "validation_error",
+                f"{where}{first.message}",
+                field=first.field,
+                limit=first.limit,
+                errors=errors,
+            ),
         )
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code in (404, 405) and not _open_path(request) and not _authorized(request):
+            # no route discovery without the token: an unknown path, or a method a route does
+            # not take, is the 401 any guarded request without the token gets
+            return error_response(request, unauthorized_error())
         code = _STARLETTE_CODES.get(exc.status_code, "bad_request")
         message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
         headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            allowed = allowed_methods(request)
+            if allowed:
+                headers["Allow"] = ", ".join(allowed)
+                message = f"{request.method} is not allowed here: use {', '.join(allowed)}"
         return error_response(request, ApiError(exc.status_code, code, message, headers=headers))
+
+
+#: where a request's parameters are, in pydantic's loc of a request validation error
+_PARAMETER_PLACES = {"header", "query", "path", "cookie"}
+
+
+def parameter_name(loc: Sequence[int | str]) -> str | None:
+    """The field of a request validation error: a parameter by its own name, as the client
+    sends it ('Idempotency-Key', 'Last-Event-ID', 'limit'; pydantic's loc is ('header',
+    'Idempotency-Key')), a body field as :func:`field_name` names it."""
+    loc = tuple(loc)
+    if len(loc) >= 2 and loc[0] in _PARAMETER_PLACES:
+        rest = field_name(loc[2:])
+        return f"{loc[1]}.{rest}" if rest else str(loc[1])
+    return field_name(loc)
+
+
+def unauthorized_error() -> ApiError:
+    """The 401 of a guarded request without the service's token (security.require_token's)."""
+    return ApiError(
+        401,
+        "unauthorized",
+        "missing or wrong bearer token",
+        field="Authorization",
+        headers={"WWW-Authenticate": 'Bearer realm="isomarch"'},
+    )
+
+
+def _authorized(request: Request) -> bool:
+    """Whether the request carries the service's token (or the service has none)."""
+    expected = getattr(request.app.state, "token", None)
+    if expected is None:
+        return True
+    scheme, _, given = (request.headers.get("authorization") or "").partition(" ")
+    return scheme.lower() == "bearer" and hmac.compare_digest(
+        given.encode("utf-8"), expected.encode("utf-8")
+    )
+
+
+#: the paths that need no token: GET /v1/health (for probes) and FastAPI's API docs (every
+#: router but health's carries security.Authorized; tests/api/test_security.py checks this
+#: list against the OpenAPI document)
+OPEN_PATHS = frozenset({"/v1/health", "/docs", "/docs/oauth2-redirect", "/openapi.json"})
+
+#: the methods a 405's Allow may list
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def _open_path(request: Request) -> bool:
+    """Whether the path is one that needs no token: a wrong method there may say so to
+    anyone."""
+    return request.url.path in OPEN_PATHS
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route takes at the request's path (Starlette's 405 lists only the
+    first route's: GET /v1/jobs and POST /v1/jobs are two routes): each method asked of the
+    app's routes in turn."""
+    allowed = []
+    for method in _METHODS:
+        scope = {**request.scope, "method": method}
+        for route in request.app.router.routes:
+            try:
+                match, _ = route.matches(scope)
+            except Exception:  # a route that cannot judge this scope takes nothing
+                continue
+            if match is Match.FULL:
+                allowed.append(method)
+                break
+    return allowed
 
 
 class CatchAllMiddleware:

@@ -121,3 +121,54 @@ def test_a_sane_request_id_is_kept_and_a_wild_one_replaced(client: TestClient) -
     assert r.headers["x-request-id"] == "abc-123"
     r = client.get("/v1/health", headers={"X-Request-Id": "no spaces\tor tabs"})
     assert r.headers["x-request-id"] != "no spaces\tor tabs"
+
+
+# -- issue 13 point 8: no route discovery without the token; Allow lists every method
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [("get", "/v1/nothing-here"), ("get", "/admin"), ("put", "/v1/jobs"),
+     ("patch", "/v1/jobs/abc"), ("get", "/v1/render"), ("delete", "/metrics")],
+)
+def test_unknown_paths_and_methods_are_401s_without_the_token(
+    guarded: TestClient, method: str, path: str
+) -> None:
+    """A 404 or 405 told a client without the token which paths and methods exist."""
+    r = guarded.request(method, path)
+    assert r.status_code == 401, r.text
+    assert r.json()["code"] == "unauthorized" and "allow" not in r.headers
+    assert r.headers["www-authenticate"].startswith("Bearer")
+    h = {"Authorization": f"Bearer {TOKEN}"}
+    assert guarded.request(method, path, headers=h).status_code in (404, 405)
+
+
+def test_the_open_paths_say_405_to_anyone(guarded: TestClient) -> None:
+    r = guarded.post("/v1/health")
+    assert r.status_code == 405 and r.headers["allow"] == "GET"
+    assert guarded.get("/openapi.json").status_code == 200
+
+
+def test_the_open_paths_are_the_operations_without_security(guarded: TestClient) -> None:
+    from isomarch.server.api.errors import OPEN_PATHS
+
+    doc = guarded.get("/openapi.json").json()
+    open_ops = {path for path, ops in doc["paths"].items() for op in ops.values()
+                if not op.get("security")}
+    assert open_ops == {"/v1/health"}
+    assert open_ops <= OPEN_PATHS
+    assert OPEN_PATHS - open_ops == {"/docs", "/docs/oauth2-redirect", "/openapi.json"}
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "allow"),
+    [("put", "/v1/jobs", "GET, POST"), ("put", "/v1/jobs/abc", "GET, DELETE"),
+     ("get", "/v1/render", "POST"), ("get", "/v1/jobs/abc/cancel", "POST"),
+     ("post", "/v1/health", "GET")],
+)
+def test_a_405_lists_every_allowed_method(
+    client: TestClient, method: str, path: str, allow: str
+) -> None:
+    r = client.request(method, path)
+    assert r.status_code == 405, r.text
+    assert r.headers["allow"] == allow
+    body = r.json()
+    assert body["code"] == "method_not_allowed" and allow in body["message"]

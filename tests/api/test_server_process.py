@@ -122,3 +122,36 @@ def test_a_missing_device_stops_the_start() -> None:
 def test_serve_is_a_named_subcommand() -> None:
     proc = subprocess.run([str(SERVER), "--help"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and "serve" in proc.stdout
+
+
+def test_every_log_line_has_a_timestamp(tmp_path: Path) -> None:
+    """Issue 13 point 8: the server's log lines (its own, uvicorn's, the access log) start with
+    the time, so that an operator can line them up with a client's."""
+    import re
+
+    port = free_port()
+    proc = subprocess.Popen(
+        [str(SERVER), "serve", "--host", "127.0.0.1", "--port", str(port), "--log-level", "info"],
+        env=_env(ISOMARCH_DATA_DIR=str(tmp_path), ISOMARCH_WARMUP="false"),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/v1/health", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "the server did not come up within 60 s"
+            time.sleep(0.2)
+        httpx.get(f"http://127.0.0.1:{port}/v1/nothing", timeout=5)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    lines = [ln for ln in out.decode().splitlines() if ln.strip()]
+    stamp = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d\.\d{3} (DEBUG|INFO|WARNING|ERROR) ")
+    assert lines and all(stamp.match(ln) for ln in lines), "\n".join(lines)
+    assert any("GET /v1/health" in ln for ln in lines)  # the access log, stamped too
+    assert any("Application startup complete" in ln for ln in lines)
