@@ -35,7 +35,7 @@ import pyopencl as cl
 import pyopencl.cltypes as clt
 
 from . import prep as P
-from .lattice import world_lattice
+from .lattice import LADDER_STEPS, world_lattice
 from .noise import PERLIN_SLOPE_BOUND
 from .program import (
     BRICK,
@@ -617,12 +617,7 @@ class Renderer:
         prep, lat = world_lattice(prep, scene.render.grid.resolution, BRICK)
         cells = lat.cells
         nbricks = int(np.prod(lat.bricks))
-        entries_guess = int(prep.pos.shape[0]) * 27
-        mem = nbricks * 4 + min(entries_guess, P.MAX_BIN_ENTRIES) * 24
-        if scene.render.method == "grid":
-            mem += nbricks * (BRICK + 1) ** 3 * 4  # worst case: every brick kept
-        w, h = scene.camera.width, scene.camera.height
-        mem += w * h * 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance + spec.cost)
+        mem = memory_bound(scene, spec, int(prep.pos.shape[0]))
         out.update(
             grid_shape=list(cells),
             cells_dense=int(np.prod(cells)),
@@ -841,6 +836,26 @@ class Renderer:
         if "cost" in host:
             ch["cost"] = host["cost"]
         return ch
+
+
+def memory_bound(scene: Scene, spec: KernelSpec, vertices: int) -> int:
+    """An upper bound on the device memory one frame of ``scene`` holds at once, known before
+    any kernel runs. The lattice is sized on the box the device tightens, which may be more
+    cubic than the analytic one, so bricks are bounded per axis by what ``resolution`` cells on
+    the ladder (at most 2^(1/4) more) and the snapped origin (one more brick) can give; vertex
+    bin entries by both vertices x bins and the bins' entry budget (build_bins never exceeds
+    it, or uses one bin); every brick may be kept."""
+    res = scene.render.grid.resolution
+    per_axis = math.ceil((math.floor(res * 2.0 ** (1.0 / LADDER_STEPS)) + 1) / BRICK) + 1
+    bricks = per_axis**3
+    entries = min(vertices * bricks, max(P.MAX_BIN_ENTRIES, vertices))
+    # brick table, bin offsets, and twice the bins: the front's coarser levels have their own
+    mem = bricks * 4 + (bricks + 1) * 4 + 2 * entries * 24
+    if spec.method == "grid":
+        mem += bricks * ((BRICK + 1) ** 3 * 4 + 3 * MASK_WORDS * 4 + 1 + 16)
+    w, h = scene.camera.width, scene.camera.height
+    mem += w * h * 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance + spec.cost)
+    return int(mem)
 
 
 def ready_stats(ready: Prepared, scene: Scene) -> dict[str, Any]:
