@@ -1,6 +1,15 @@
 /* Grid preparation: conservative bounds of D over bricks (the front's test), corner densities of
  * the bricks the front kept, and the alive test of each brick. */
 
+/* q of vertex v (xyz, w = 1/R^2) at the nearest (*qf: farthest) point of the box [blo, bhi]. */
+inline float im_box_q(float4 v, float3 blo, float3 bhi, float *qf)
+{
+    float3 en = fmax(fmax(blo - v.xyz, v.xyz - bhi), (float3)(0.0f));
+    float3 ef = fmax(fabs(v.xyz - blo), fabs(v.xyz - bhi));
+    *qf = dot(ef, ef) * v.w;
+    return dot(en, en) * v.w;
+}
+
 /* Bounds (lo, hi) of D over the box [blo, bhi]. Each term is bounded by k at the nearest and
  * the farthest point of the box (k decreases in q); negative strengths swap the roles. */
 inline float2 im_box_bounds(const im_field_t *fld, int bin, float3 blo, float3 bhi)
@@ -10,12 +19,9 @@ inline float2 im_box_bounds(const im_field_t *fld, int bin, float3 blo, float3 b
     for (int i = fld->bin_start[bin]; i < end; ++i) {
         float4 v = fld->vtx[i];
         float2 sq = fld->vsq[i];
-        float3 en = fmax(fmax(blo - v.xyz, v.xyz - bhi), (float3)(0.0f));
-        float qn = dot(en, en) * v.w;
+        float qf, qn = im_box_q(v, blo, bhi, &qf);
         if (qn >= sq.y)
             continue;
-        float3 ef = fmax(fabs(v.xyz - blo), fabs(v.xyz - bhi));
-        float qf = dot(ef, ef) * v.w;
         float kn = im_k(qn, fld->sharpness);
         float kf = qf < sq.y ? im_k(qf, fld->sharpness) : 0.0f;
         if (sq.x >= 0.0f) { hi += sq.x * kn; lo += sq.x * kf; }

@@ -32,12 +32,10 @@ inline float im_lipschitz(const im_field_t *fld, int bin, im_ray_t r, float t0, 
     for (int i = fld->bin_start[bin]; i < end; ++i) {
         float4 v = fld->vtx[i];
         float2 sq = fld->vsq[i];
-        float3 en = fmax(fmax(blo - v.xyz, v.xyz - bhi), (float3)(0.0f));
-        float qn = dot(en, en) * v.w;
+        float qf, qn = im_box_q(v, blo, bhi, &qf);
         if (qn >= sq.y)
             continue;
-        float3 ef = fmax(fabs(v.xyz - blo), fabs(v.xyz - bhi));
-        float qf = fmin(dot(ef, ef) * v.w, sq.y);
+        qf = fmin(qf, sq.y);
         lam += fabs(sq.x) * 2.0f * sqrt(v.w) * im_dk_sqrtq_bound(qn, qf, fld->sharpness);
 #if IM_NOISE
         dmax += fabs(sq.x) * im_k(qn, fld->sharpness);
