@@ -48,9 +48,13 @@ PERM: np.ndarray = np.array(_PERMUTATION + _PERMUTATION, dtype=np.uint8)
 PERM.setflags(write=False)
 
 #: Bound on |d perlin / d x_a| along each axis a, everywhere. In a cell, perlin = sum_c W_c (g_c .
-#: r_c) with trilinear fade weights W_c (sum 1), |g_c . r_c| <= 2 (two unit components, |r_a| <=
-#: 1) and sum_c |dW_c/dx| = 2 fade'(x) <= 2 * 15/8; so |dperlin/dx| <= 3.75 * 2 + 1.
-PERLIN_SLOPE_BOUND = 8.5
+#: r_c) with trilinear fade weights W_c (sum 1) and r_c = f - c, so d/dx = sum_c dW_c/dx (g_c .
+#: r_c) + sum_c W_c g_c,x. The second sum is at most 1. In the first, dW_c/dx = +-fade'(f_x)
+#: W^yz_c and |g_c . r_c| <= |r_x| + |r_y| + |r_z| (components of g in {0, +-1}); summed over
+#: the corners with those weights, |r_x| gives f_x + (1 - f_x) = 1, and |r_y| gives
+#: 2 [(1 - fade(f_y)) f_y + fade(f_y) (1 - f_y)] <= 1 (the bracket is t + fade(t)(1 - 2t) <= 1/2,
+#: equal at t = 1/2), as does |r_z|. With fade' <= 15/8: |dperlin/dx| <= 15/8 * 3 + 1.
+PERLIN_SLOPE_BOUND = 6.625
 
 _P = PERM.astype(np.intp)  # indexing table; sums like PERM[X] + Y must not wrap at 256
 
