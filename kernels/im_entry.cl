@@ -215,9 +215,7 @@ __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const i
     if (im_classify(im_box_bounds(&fld, bin, lo, lo + cell), nlo, nhi, threshold) == 2)
         atomic_or(&m[2 * IM_MASK_WORDS + (li >> 5)], 1u << (li & 31));
 }
-#endif
 
-#if IM_NO_MISS
 /* The no-miss mode in a cell its bound cannot rule out: the first crossing of F on [ta, tb] by
  * segment tracing, or -1 with *in F's side at tb. A side of F at ta other than the one the ray
  * carries (*in, -1: not known yet) is a crossing on the entry face, refined around it. */

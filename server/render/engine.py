@@ -2,26 +2,32 @@
 
 Stages (each timed in :attr:`Frame.stats`):
 
-1. *field*: the local frame, the bound on where the surface can be, the vertex bins (prep.py);
-   for the infinite-support falloffs the bound is then tightened on a coarse lattice with the
-   same conservative brick test the front uses.
-2. *front* (grid method): bricks of IM_BRICK^3 cells are visited breadth-first from the bricks
-   that hold vertices; a brick whose conservative bound on F reaches T opens its 26 neighbours,
-   and one that the surface may cross is kept. Empty space is never evaluated.
+1. *field*: the local frame, the bound on where the surface can be (tightened on a coarse
+   lattice with the same conservative box test the front uses), the world-aligned lattice
+   (lattice.py) and the vertex bins on it (prep.py).
+2. *front* (grid method): an octree descends from one box holding the lattice through the
+   boxes whose conservative bound on F straddles T, down to bricks of IM_BRICK^3 cells (or, with
+   ``grid.front = "vertex"``, the 2005 note's front spreads from the bricks holding vertices).
+   Empty space and deep interiors are dropped whole, and recorded as outside or inside.
 3. *corners*: F - T at the (IM_BRICK+1)^3 corners of each kept brick; bricks whose corners all
-   share a sign are dropped from the brick table (they hold no alive cell).
+   share a sign leave the brick table for the side they are on; in the no-miss mode, the cells
+   whose corners agree but whose bound admits a crossing are marked "maybe".
 4. *render*: one work-item per pixel, in bands of rows so a render can be cancelled between
    launches: a brick DDA, a cell DDA in occupied bricks, one sign sequence of F - T carried
    through every brick and cell (empty bricks and cells without a crossing by their recorded
    side), the exact first root of the trilinear interpolant (a cubic along the ray) in alive
-   cells, then regula falsi on the true F.
+   cells, then regula falsi on the true F; in the no-miss mode, alive and maybe cells are
+   traced on F by segment tracing instead.
 
-The plain marching baseline (method "march") shares stage 1 and the field code, and marches F
-with a fixed step through the same bins.
+Stages 1-3 are kept per scene content (:class:`Prepared`), so a frame that changes only the
+camera or the channels skips them. The plain marching baseline (method "march") and segment
+tracing (method "segment") share stage 1 and the field code, and march F through the same bins,
+with a fixed step or with Lipschitz-safe ones.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
 import time
@@ -108,7 +114,7 @@ class GridState:
     visited: int  # boxes (octree) or bricks (vertex front) classified
     waves: int  # octree levels or breadth-first waves
     corners_dev: cl.Buffer | None
-    masks_dev: cl.Buffer | None  # per stored brick: alive-cell bits, then inside-cell bits
+    masks_dev: cl.Buffer | None  # per kept brick: alive-, inside- (and maybe-) cell bits
 
 
 @dataclass
@@ -134,8 +140,6 @@ PREPARED_BYTES = 512 << 20
 def prepared_key(scene: Scene) -> str:
     """Content key of what :class:`Prepared` depends on: the mesh's arrays, the field, and the
     render settings that shape the grid and the bins (never the camera or the channels)."""
-    import hashlib
-
     h = hashlib.sha256()
     for arr in scene.mesh.arrays():
         h.update(np.ascontiguousarray(arr).tobytes())
