@@ -165,7 +165,9 @@ async def test_a_render_over_budget_is_stopped_by_the_engine(make_app) -> None:
 
 
 async def test_after_a_timeout_the_service_goes_on(make_app, pocl: Renderer) -> None:
-    app = make_app(renderers=[SlowPolls(pocl, delay=0.15)], render_timeout_s=0.25)
+    # one poll's delay is over the budget: the render is stopped at its first poll, however
+    # few it makes (a grid the renderer has prepared before is polled once, per band)
+    app = make_app(renderers=[SlowPolls(pocl, delay=0.3)], render_timeout_s=0.25)
     async with serving(app) as c:
         slow = await c.post("/v1/render", json=scene(**{"camera.width": 31}))
         assert slow.status_code == 504, slow.text
