@@ -133,6 +133,17 @@ def serve(
             f"cannot lock the data directory {settings.data_dir}: {exc.strerror or exc}", code=1
         ) from None
 
+    if settings.jobs_mode == "farm":
+        # the job manager's start needs the farm's Redis: without it, one line, not uvicorn's
+        # traceback of a failed lifespan
+        from .jobs.farm import FarmUnavailable, connect
+
+        try:
+            connect(str(settings.redis_url)).close()
+        except FarmUnavailable as exc:
+            lock.release()
+            raise _fail(f"farm mode: {exc}", code=1) from None
+
     log_config = logging_config(settings.log_level)
     logging.config.dictConfig(log_config)
     try:

@@ -189,7 +189,14 @@ class Settings(BaseSettings):
     frame_lease_s: PositiveSeconds = Field(
         default=15.0,
         description="farm mode: a running frame whose worker has not renewed its lease for this "
-        "long is rendered again elsewhere",
+        "long is rendered again elsewhere; a worker whose heartbeat is this old is not counted",
+    )
+    frame_time_limit_s: Annotated[float, Field(gt=0, le=7 * 24 * 3600, allow_inf_nan=False)] = (
+        Field(
+            default=3600.0,
+            description="farm mode: a frame's attempt running longer than this (seconds, up to "
+            "a week) is failed, counted as a failure, and its worker is told to stop it",
+        )
     )
 
     @property

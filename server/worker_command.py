@@ -6,16 +6,22 @@ compiled program. RQ's SimpleWorker (:func:`.jobs.farm.worker_class`) runs each 
 process (no fork per job, which would throw the context away). Settings come from the same
 ``ISOMARCH_*`` variables and settings file as the service; the flags override them. A Redis
 that cannot be reached, a bad setting or a missing device ends the command with a message and
-a non-zero status.
+a non-zero status; once it runs, a Redis that goes away is not the end: the command supervises
+RQ's worker loop (:func:`.jobs.farm.run_worker`), waits for Redis with a capped backoff (0.5 s
+doubled up to 2 s, said at once and then every 30 s), and takes frames again in the same
+process; a frame that renders meanwhile finishes, and its report waits for Redis.
 
 SIGTERM or Ctrl-C: the frame in progress is finished, then the worker exits. A worker killed
-outright (SIGKILL, a crash, a lost machine) stops renewing its frame's lease; the service
-then renders that frame again elsewhere.
+outright (SIGKILL, a crash, a lost machine) stops renewing its frame's lease and its
+heartbeat; the service then renders that frame again elsewhere and stops counting the worker,
+both within one lease.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import socket
 from pathlib import Path
 from typing import Annotated
 
@@ -61,8 +67,9 @@ def worker_command(
         float | None,
         typer.Option(
             min=0.5,
-            help="lease this worker holds on a frame, renewed every third of it "
-            "(default: the service's frame_lease_s, sent with each frame)",
+            help="lease this worker holds on a frame, and the life of its heartbeat, renewed "
+            "every third of it (default: the service's frame_lease_s, sent with each frame and "
+            "kept in Redis)",
         ),
     ] = None,
     burst: Annotated[
@@ -100,8 +107,10 @@ def worker_command(
     if not settings.redis_url:
         raise _fail("give the farm's Redis: --redis URL (or ISOMARCH_REDIS_URL)")
     root = settings.frames_root
+    from .cli import LOG_DATEFMT, LOG_FORMAT
+
     logging.basicConfig(
-        level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s"
+        level=settings.log_level.upper(), format=LOG_FORMAT, datefmt=LOG_DATEFMT
     )
 
     try:
@@ -121,10 +130,14 @@ def worker_command(
     except (ValueError, RuntimeError) as exc:
         raise _fail(f"cannot open device {selector!r}: {exc}", code=1) from None
 
-    ctx = farm.WorkerContext(renderer=renderer, storage_root=root, connection=conn, lease_s=lease_s)
-    farm.set_worker_context(ctx)
+    ctx = farm.WorkerContext(
+        renderer=renderer,
+        storage_root=root,
+        connection=conn,
+        lease_s=lease_s,
+        default_lease_s=settings.frame_lease_s,
+    )
     keys = farm.FarmKeys(queue or settings.farm_queue)
-    worker = farm.worker_class()(keys.queues, connection=conn, name=ctx.name)
     typer.echo(
         f"worker {ctx.name}: {renderer.device_name}; queues {', '.join(keys.queues)} on "
         f"{farm.redacted(settings.redis_url)}; frames under {root}",
@@ -133,9 +146,15 @@ def worker_command(
     import redis
 
     try:
-        worker.work(burst=burst, logging_level=settings.log_level.upper())
-    except redis.RedisError as exc:
+        # supervised: a Redis that goes away is waited for (backoff), and frames go on after
+        farm.run_worker(
+            ctx,
+            keys,
+            burst=burst,
+            logging_level=settings.log_level.upper(),
+            url=settings.redis_url,
+            info={"pid": os.getpid(), "host": socket.gethostname(), "device": renderer.device_name},
+        )
+    except redis.RedisError as exc:  # only where the supervisor itself could not go on
         url = farm.redacted(settings.redis_url)
         raise _fail(f"lost Redis at {url}: {exc}", code=1) from None
-    finally:
-        farm.set_worker_context(None)

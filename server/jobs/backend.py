@@ -62,13 +62,16 @@ class FrameTask:
         return cls(**json.loads(text))
 
 
-ReportKind = Literal["started", "done", "failed", "canceled", "lost"]
+ReportKind = Literal["started", "done", "failed", "canceled", "lost", "requeued"]
 
 
 @dataclass(frozen=True)
 class FrameReport:
     """What became of a task: ``started``, then one of ``done``, ``failed``, ``canceled``
-    (the worker saw the cancel and stopped) or ``lost`` (the worker vanished)."""
+    (the worker saw the cancel and stopped), ``lost`` (the worker vanished: counted as a
+    failure) or ``requeued`` (the backend lost track of it for reasons of its own, such as a
+    farm's Redis that was unreachable or lost its data: a new attempt, no failure counted;
+    it may come before any ``started``)."""
 
     job_id: str
     frame: int

@@ -23,7 +23,9 @@ Events (``Event.type``, ``Event.data``):
 - ``frame.canceled``: ``{"frame"}`` (queued frames at cancel), plus ``"attempt"`` for a running
   one that stopped.
 - ``frame.queued``: ``{"frame", "reason"}``: ``retry`` (POST retry), ``restart`` (it was running
-  when the service stopped).
+  when the service stopped), ``backend`` (the backend lost track of the running frame for
+  reasons no render caused, such as a farm's Redis that was unreachable or lost its data; with
+  ``"attempt"`` and ``"error"`` saying what happened): a new attempt, no failure counted.
 """
 
 from __future__ import annotations
@@ -651,9 +653,10 @@ class JobManager:
         now = self.clock()
         key = (r.job_id, r.frame)
         status = row.status
-        if r.kind == "canceled" and status.state is FrameState.queued:
-            # the task stopped before it started: the frame goes out again as a new attempt
-            log.info("task %s/%d/%d canceled before it started", *key, r.attempt)
+        if r.kind in ("canceled", "requeued") and status.state is FrameState.queued:
+            # the task stopped (or was lost by the backend) before it started: the frame goes
+            # out again as a new attempt
+            log.info("task %s/%d/%d %s before it started", *key, r.attempt, r.kind)
             self._dispatched.pop(key, None)
             return
         started: FrameStatus | None = None
@@ -718,6 +721,11 @@ class JobManager:
             )
             return
         self._store.put_frame(job_id, r.frame, new, finished_at=now if terminal else None)
+        if r.kind == "requeued" and new.state is FrameState.queued:
+            self._event(
+                job_id, "frame.queued", {**data, "reason": "backend", "error": r.error}, now
+            )
+            return
         if new.state is FrameState.canceled:
             extra = {"error": new.error} if r.kind in ("failed", "lost") else {}
             self._event(job_id, "frame.canceled", {**data, **extra}, now)
@@ -748,7 +756,13 @@ class JobManager:
 
 
 #: the state machine event of each final report
-_REPORT_EVENTS = {"done": "finish", "failed": "fail", "canceled": "stop", "lost": "lose"}
+_REPORT_EVENTS = {
+    "done": "finish",
+    "failed": "fail",
+    "canceled": "stop",
+    "lost": "lose",
+    "requeued": "requeue",  # the backend's loss, not the render's: no failure counted
+}
 #: job states after which nothing runs any more
 FINISHED = frozenset({JobState.done, JobState.failed, JobState.canceled})
 

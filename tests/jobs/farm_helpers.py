@@ -14,7 +14,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -60,8 +60,22 @@ def tiny_scene(width: int = 32, height: int = 24, resolution: int = 16) -> dict[
 
 
 def slow_scene() -> dict[str, Any]:
-    """A frame that takes a second or two on PoCL: long enough to catch it running."""
-    return tiny_scene(width=320, height=240, resolution=96)
+    """A frame that takes a second or two on PoCL (640x480, ray-marched: no grid for a cache to
+    keep, so every try costs the same), in five bands, so a cancel is seen between them: long
+    enough to catch it running."""
+    return march_scene(640, 480, steps=512, octaves=4)
+
+
+def march_scene(
+    width: int = 320, height: int = 240, steps: int = 512, octaves: int = 4
+) -> dict[str, Any]:
+    """A frame of the plain ray-marching method: no grid to cache, so every frame (and every
+    try of one) costs the same. The default takes about half a second on PoCL on 2 busy cores;
+    1024x768 with 512 steps and 6 octaves about 7 s, in 12 bands (a cancel poll each)."""
+    doc = tiny_scene(width, height)
+    doc["field"]["noise"]["octaves"] = octaves
+    doc["render"] = {"method": "march", "march": {"steps": steps}}
+    return doc
 
 
 def free_port() -> int:
@@ -80,47 +94,77 @@ def wait_for(pred: Callable[[], Any], timeout: float, what: str, every: float = 
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-@contextmanager
-def redis_server(workdir: Path) -> Iterator[str]:
-    """A throw-away redis-server on loopback (no persistence); its URL. Always stopped."""
-    binary = require_redis_server()
-    port = free_port()
-    log = open(workdir / "redis.log", "wb")
-    proc = subprocess.Popen(
-        [
-            binary,
+class RedisServer:
+    """A redis-server on a loopback port of its own that a test may kill and start again on
+    the same port and data directory. ``persist``: an append-only file (fsync every second,
+    Redis's default), so the queues survive a restart; without it a restart loses everything."""
+
+    def __init__(self, workdir: Path, *, persist: bool = False) -> None:
+        self.binary = require_redis_server()
+        self.workdir, self.persist = workdir, persist
+        self.port = free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.proc: subprocess.Popen | None = None
+        self.starts = 0
+
+    def start(self) -> None:
+        self.starts += 1
+        log = open(self.workdir / f"redis{self.starts}.log", "wb")
+        args = [
+            self.binary,
             "--port",
-            str(port),
+            str(self.port),
             "--bind",
             "127.0.0.1",
             "--save",
             "",
             "--appendonly",
-            "no",
+            "yes" if self.persist else "no",
             "--dir",
-            str(workdir),
-        ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    url = f"redis://127.0.0.1:{port}/0"
-    try:
-        conn = redis.Redis.from_url(url)
+            str(self.workdir),
+        ]
+        self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        conn = redis.Redis.from_url(self.url)
+        proc = self.proc
 
         def up() -> bool:
             if proc.poll() is not None:
-                raise AssertionError(f"redis-server exited: {(workdir / 'redis.log').read_text()}")
+                text = (self.workdir / f"redis{self.starts}.log").read_text()
+                raise AssertionError(f"redis-server exited: {text}")
             try:
                 return bool(conn.ping())
             except redis.ConnectionError:
                 return False
+            except redis.BusyLoadingError:
+                return False
 
-        wait_for(up, 10, "redis-server to answer")
-        conn.close()
-        yield url
+        try:
+            wait_for(up, 10, "redis-server to answer")
+        finally:
+            conn.close()
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown save, connections cut at once."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            stop_process(self.proc)
+
+
+@contextmanager
+def redis_server(workdir: Path, *, persist: bool = False) -> Iterator[str]:
+    """A throw-away redis-server on loopback (no persistence by default); its URL. Always
+    stopped."""
+    server = RedisServer(workdir, persist=persist)
+    try:
+        server.start()
+        yield server.url
     finally:
-        stop_process(proc)
-        log.close()
+        server.stop()
 
 
 def stop_process(proc: subprocess.Popen, grace: float = 5.0) -> None:
@@ -194,6 +238,7 @@ EVENT_OF = {
     "failed": "fail",
     "canceled": "stop",
     "lost": "lose",
+    "requeued": "requeue",
 }
 
 
@@ -210,6 +255,8 @@ class MiniManager:
     tasks: dict[int, FrameTask] = field(default_factory=dict)
     reports: list[FrameReport] = field(default_factory=list)
     dropped: list[FrameReport] = field(default_factory=list)
+    #: frames whose unstarted task was requeued by the backend (sent again as a new attempt)
+    dispatched_again: list[int] = field(default_factory=list)
     cond: threading.Condition = field(default_factory=threading.Condition)
 
     def run(self, job_id: str, scenes: list[dict[str, Any]], priority: int = 0) -> None:
@@ -237,6 +284,12 @@ class MiniManager:
             if r.job_id != self.job_id or r.attempt != self.tasks[r.frame].attempt:
                 self.dropped.append(r)
                 return
+            if r.kind == "requeued" and self.frames[r.frame].state is FrameState.queued:
+                self.dispatched_again.append(r.frame)  # lost before it started: a new attempt
+                self.tasks[r.frame] = replace(self.tasks[r.frame], attempt=r.attempt + 1)
+                self.backend.submit(self.tasks[r.frame])
+                self.cond.notify_all()
+                return
             try:
                 st = states.apply(
                     self.frames[r.frame],
@@ -248,7 +301,7 @@ class MiniManager:
                 self.dropped.append(r)
                 return
             self.frames[r.frame] = st
-            if st.state is FrameState.queued and r.kind in ("failed", "lost"):
+            if st.state is FrameState.queued and r.kind in ("failed", "lost", "requeued"):
                 self._dispatch(r.frame)
             self.cond.notify_all()
 

@@ -375,17 +375,39 @@ def test_a_finished_frame_is_never_taken_for_lost(mm: MiniManager, conn: Any) ->
     assert not [r for r in mm.reports if r.kind == "lost"]
 
 
-def test_a_frame_whose_rq_job_vanished_unstarted_is_lost(mm: MiniManager, conn: Any) -> None:
+def test_a_frame_taken_by_a_worker_that_vanished_unstarted_is_lost(
+    mm: MiniManager, conn: Any
+) -> None:
     from rq import Queue
 
     mm.run("j1", [tiny_scene()])
     job_id = rq_job_id(mm.tasks[0].key)
-    # a worker took it off the queue and died before it said anything; its record is gone
+    # a worker took it off the queue (RQ marks it started) and died before it said anything
     Queue(farm.DEFAULT_QUEUE, connection=conn).remove(job_id)
-    conn.delete(f"rq:job:{job_id}")
+    conn.hset(f"rq:job:{job_id}", "status", "started")
     mm.wait(lambda: mm.tasks[0].attempt == 2, 10, "a second attempt")
     assert mm.kinds(0) == [(1, "started"), (1, "lost")]
+    assert mm.frames[0].failures == 1  # a worker's death counts
     assert Queue(farm.DEFAULT_QUEUE, connection=conn).job_ids == [rq_job_id(mm.tasks[0].key)]
+
+
+def test_a_frame_whose_rq_job_redis_lost_goes_back_uncharged(mm: MiniManager, conn: Any) -> None:
+    """An RQ job record that is gone (no worker marks a job it takes that way: Redis lost it)
+    is no failure of the frame: a new attempt, nothing counted (issue 13, point 4.3)."""
+    from rq import Queue
+
+    mm.run("j1", [tiny_scene(), tiny_scene()])
+    gone, emptied = rq_job_id(mm.tasks[0].key), rq_job_id(mm.tasks[1].key)
+    conn.delete(f"rq:job:{gone}")  # its record lost (the queue entry stays: a worker skips it)
+    Queue(farm.DEFAULT_QUEUE, connection=conn).remove(gone)
+    conn.lrem(f"rq:queue:{farm.DEFAULT_QUEUE}", 0, emptied)  # only its queue entry lost
+    mm.wait(lambda: all(t.attempt == 2 for t in mm.tasks.values()), 10, "second attempts")
+    assert mm.kinds(0) == mm.kinds(1) == [(1, "requeued")]
+    assert mm.dispatched_again == [0, 1] or mm.dispatched_again == [1, 0]
+    assert all(st.failures == 0 and st.state is FrameState.queued for st in mm.frames.values())
+    assert sorted(Queue(farm.DEFAULT_QUEUE, connection=conn).job_ids) == sorted(
+        rq_job_id(t.key) for t in mm.tasks.values()
+    )
 
 
 # ------------------------------------------- real worker processes, behind the JobManager
@@ -438,7 +460,8 @@ def test_two_workers_render_a_job(
         by_worker.setdefault(f.worker or "", []).append(f.stats["program_cached"])
     assert set(by_worker) <= _worker_names(workers)
     assert all(cached[1:] == [True] * (len(cached) - 1) for cached in by_worker.values())
-    assert RQBackend(redis_url).workers == 2
+    # both counted (their heartbeats), the one that started too late for a frame too
+    wait_for(lambda: RQBackend(redis_url).workers == 2, 30, "both workers counted")
 
 
 def test_cancel_drops_queued_frames_and_stops_the_running_one(
@@ -493,7 +516,7 @@ def test_a_killed_worker_s_frame_is_rendered_by_the_other(
     assert job.state is JobState.done, job
     for f in job.frames:
         _, channels = decode_exr(farm_manager.frame_path(view.id, f.frame).read_bytes())
-        assert channels["A"].shape == (240, 320) and channels["A"].max() == 1.0
+        assert channels["A"].shape == (480, 640) and channels["A"].max() == 1.0
     again = job.frames[frame]
     assert (again.attempts, again.failures) == (2, 1)
     assert again.worker in _worker_names(workers) - {victim}
