@@ -550,7 +550,10 @@ class JobManager:
     def _fill(self) -> None:
         """Tops the backend up to ``lookahead x workers`` tasks not yet started, taking queued
         frames in priority, submission and frame order."""
-        tasks: list[FrameTask] = []
+        # Tasks join _dispatched only once the transaction that counted their dispatch has
+        # committed: a store error midway through a pass rolls the counts back, and a task
+        # registered before it would be skipped by every later pass, never submitted.
+        pending: dict[tuple[str, int], FrameTask] = {}
         with self._lock:
             if not self._active:
                 return
@@ -559,28 +562,36 @@ class JobManager:
                 return
             with self._store.tx():
                 for job_id, priority in self._store.queued_jobs():
-                    busy = sum(1 for k in self._dispatched if k[0] == job_id)
+                    taken = (*self._dispatched, *pending)
+                    busy = sum(1 for k in taken if k[0] == job_id)
                     for row in self._store.queued_frames(job_id, room + busy):
-                        if (job_id, row.frame) in self._dispatched:
+                        key = (job_id, row.frame)
+                        if key in self._dispatched or key in pending:
                             continue
+                        try:
+                            scene = merge_patch(self._base_scene(job_id), json.loads(row.patch))
+                        except Exception:
+                            # one job's unreadable frame must not stop the jobs behind it
+                            log.exception("frame %s/%d cannot be built; skipped", *key)
+                            break
                         attempt = row.dispatches + 1
                         self._store.set_dispatches(job_id, row.frame, attempt)
-                        task = FrameTask(
+                        pending[key] = FrameTask(
                             job_id=job_id,
                             frame=row.frame,
                             attempt=attempt,
                             priority=priority,
-                            scene=merge_patch(self._base_scene(job_id), json.loads(row.patch)),
+                            scene=scene,
                             output=frame_output(job_id, row.frame),
                             spec=row.spec,
                         )
-                        self._dispatched[(job_id, row.frame)] = task
-                        tasks.append(task)
                         room -= 1
                         if room == 0:
                             break
                     if room == 0:
                         break
+            self._dispatched.update(pending)
+        tasks = list(pending.values())
         for task in tasks:
             try:
                 self.backend.submit(task)

@@ -305,18 +305,6 @@ def test_an_exception_in_one_dispatch_pass_is_logged_and_the_loop_goes_on(manage
     assert m.get(a.id).state is JobState.done and m.get(b.id).state is JobState.done
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "manager._fill registers each new task in self._dispatched inside the store "
-        "transaction, before backend.submit; when a store call raises midway through a pass "
-        "(here set_dispatches of the job's 2nd frame: 'database or disk is full'), the "
-        "transaction rolls back and _dispatch_loop logs the error, but the tasks already put "
-        "in _dispatched stay there without ever being submitted: every later pass skips those "
-        "frames ('(job_id, row.frame) in self._dispatched') and counts them against the "
-        "lookahead room, so the frame stays queued forever and its job never finishes"
-    ),
-)
 def test_a_store_error_midway_through_a_dispatch_pass_strands_no_frame(managers, caplog) -> None:
     caplog.set_level(logging.INFO, logger=LOGGER)
     backend = ManualBackend(workers=2)  # room for four tasks: all three frames in one pass
@@ -344,18 +332,6 @@ def test_a_store_error_midway_through_a_dispatch_pass_strands_no_frame(managers,
     assert m.get(a.id).state is JobState.done and m.get(b.id).state is JobState.done
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "an error tied to one job repeats in every dispatch pass and stops the whole pass: "
-        "manager._fill builds the tasks of all jobs in one store transaction under one "
-        "try (in _dispatch_loop), in priority/submission order, so when a frame of the first "
-        "queued job cannot be built (here its stored patch is not JSON: json.loads raises in "
-        "_fill) every pass raises before it reaches the jobs behind it; they never get a "
-        "task, and the frame itself is neither failed nor given a reason (the log says "
-        "'dispatching frames failed; trying again' once a second, forever)"
-    ),
-)
 def test_a_job_whose_frame_cannot_be_built_does_not_stop_the_other_jobs(
     tmp_path: Path, caplog
 ) -> None:
