@@ -27,7 +27,7 @@ from typing import Any, Literal, Protocol
 class FrameLike(Protocol):
     stats: dict[str, Any]
 
-    def to_exr(self) -> bytes: ...
+    def to_exr(self, *, job: str | None = None, frame: int | None = None) -> bytes: ...
 
 
 class RendererLike(Protocol):
@@ -147,7 +147,7 @@ def run_task(
     t0 = time.perf_counter()
     scene = Scene.model_validate(task.scene)
     frame = renderer.render(scene, cancel)
-    data = frame.to_exr()
+    data = frame.to_exr(job=task.job_id, frame=task.frame)  # the EXR header names both
     atomic_write(root / task.output, data)
     stats = {k: v for k, v in frame.stats.items() if isinstance(v, (int, float, str, bool))}
     stats.update(

@@ -82,7 +82,7 @@ def test_each_frame_is_the_single_render_of_its_patched_scene(
             want["field"]["threshold"] = 0.45
         alone = renderer.render(Scene.model_validate(want))
         data = m.frame_path(view.id, k).read_bytes()
-        assert data == alone.to_exr()
+        assert data == alone.to_exr(job=view.id, frame=k)  # the header names job and frame
         _, channels = decode_exr(data)
         for name, arr in alone.channels.items():  # RGB are half floats in the file
             np.testing.assert_array_equal(channels[name], arr.astype(channels[name].dtype))
