@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import io
 import zipfile
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -167,6 +168,14 @@ def _pick(names: dict[str, str], wanted: tuple[str, ...]) -> str | None:
     return None
 
 
+def _by_lower(real: Iterable[Any]) -> dict[str, Any]:
+    """Lower-cased name -> the first real name that lowers to it (for :func:`_pick`)."""
+    names: dict[str, Any] = {}
+    for name in real:
+        names.setdefault(str(name).lower(), name)
+    return names
+
+
 # -- OBJ and PLY
 def _load_mesh(data: bytes, ft: str, max_vertices: int | None) -> Points:
     import trimesh
@@ -193,9 +202,7 @@ def _load_mesh(data: bytes, ft: str, max_vertices: int | None) -> Points:
     table = element.get("data")
     if table is None or not props:
         return Points(pos)
-    names = {}
-    for name in props:
-        names.setdefault(str(name).lower(), name)
+    names = _by_lower(props)
     found: dict[str, tuple[np.ndarray, str]] = {}
     for what, wanted in (("radius", RADIUS_NAMES), ("strength", STRENGTH_NAMES)):
         name = _pick(names, wanted)
@@ -322,9 +329,7 @@ def _load_npz(data: bytes, max_vertices: int | None) -> Points:
     if max_vertices is not None and shape[0] > max_vertices:
         raise TooManyPoints("NPZ", shape[0], max_vertices)
     n = shape[0]
-    names = {}
-    for k in members:
-        names.setdefault(k.lower(), k)
+    names = _by_lower(members)
     found: dict[str, tuple[np.ndarray, str]] = {}
     for what, wanted in (("radius", RADIUS_NAMES), ("strength", STRENGTH_NAMES)):
         key = _pick(names, wanted)
