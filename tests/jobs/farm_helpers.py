@@ -22,6 +22,7 @@ import pytest
 import redis
 from isomarch.server.jobs import states
 from isomarch.server.jobs.backend import FrameReport, FrameTask, frame_output
+from isomarch.server.jobs.model import JobDocument
 from isomarch.server.jobs.states import FrameState, FrameStatus
 
 from tests.render.helpers import MINIMAL
@@ -49,6 +50,21 @@ def require_redis_server() -> str:
         # one line in the summary of `make test` (-ra), rather than one per test
         pytest.skip(REDIS_MISSING, allow_module_level=True)
     return binary
+
+
+def animation(n: int, base: dict[str, Any]) -> JobDocument:
+    """A job of n frames of ``base`` whose camera moves along a short line."""
+    return JobDocument.model_validate(
+        {
+            "scene": base,
+            "animate": {
+                "count": n,
+                "tracks": [
+                    {"path": "/camera/position", "from": [-1.0, 0.0, 4.0], "to": [1.0, 0.5, 4.0]}
+                ],
+            },
+        }
+    )
 
 
 def tiny_scene(width: int = 32, height: int = 24, resolution: int = 16) -> dict[str, Any]:

@@ -28,7 +28,6 @@ from isomarch.server.jobs import farm
 from isomarch.server.jobs.backend import FrameTask, frame_output
 from isomarch.server.jobs.farm import FarmKeys, RQBackend, WorkerContext, rq_job_id
 from isomarch.server.jobs.manager import JobManager
-from isomarch.server.jobs.model import JobDocument
 from isomarch.server.jobs.states import FrameState, JobState
 from isomarch.server.render.engine import Renderer
 from isomarch.server.render.exr import decode_exr
@@ -38,6 +37,7 @@ from tests.jobs.conftest import run_to_end
 from tests.jobs.farm_helpers import (
     MiniManager,
     Workers,
+    animation,
     free_port,
     redis_server,
     require_redis_server,
@@ -420,20 +420,6 @@ def farm_manager(redis_url: str, conn: Any, root: Path, tmp_path: Path) -> Itera
     m.stop()
 
 
-def _animation(n: int, base: dict[str, Any]) -> JobDocument:
-    return JobDocument.model_validate(
-        {
-            "scene": base,
-            "animate": {
-                "count": n,
-                "tracks": [
-                    {"path": "/camera/position", "from": [-1.0, 0.0, 4.0], "to": [1.0, 0.5, 4.0]}
-                ],
-            },
-        }
-    )
-
-
 def _worker_names(workers: Workers) -> set[str]:
     return {f"{socket.gethostname()}-{p.pid}" for p in workers.procs}
 
@@ -442,7 +428,7 @@ def test_two_workers_render_a_job(
     farm_manager: JobManager, workers: Workers, pocl: Renderer, redis_url: str
 ) -> None:
     workers.start(2)
-    doc = _animation(8, tiny_scene())
+    doc = animation(8, tiny_scene())
     view, _ = farm_manager.submit(doc)
     events = run_to_end(farm_manager, view.id, timeout=45)
 
@@ -469,14 +455,14 @@ def test_cancel_drops_queued_frames_and_stops_the_running_one(
 ) -> None:
     (proc,) = workers.start(1)
     keys = FarmKeys()
-    view, _ = farm_manager.submit(_animation(4, slow_scene()))
+    view, _ = farm_manager.submit(animation(4, slow_scene()))
     wait_for(lambda: list(conn.scan_iter(keys.lease("*"))), 30, "a frame to start")
     assert [f.frame for f in farm_manager.get(view.id).frames if f.state == "running"] == [0]
     farm_manager.cancel(view.id)
     events = run_to_end(farm_manager, view.id, timeout=30)
     # the one worker takes frames in order: once a job submitted after the cancel is done,
     # any frame wrongly left in the queue ahead of it has been taken (and seen below)
-    after, _ = farm_manager.submit(_animation(1, tiny_scene()))
+    after, _ = farm_manager.submit(animation(1, tiny_scene()))
     run_to_end(farm_manager, after.id, timeout=30)
     assert farm_manager.get(after.id, frames=False).state is JobState.done
 
@@ -503,7 +489,7 @@ def test_a_killed_worker_s_frame_is_rendered_by_the_other(
     procs = workers.start(2)
     wait_for(lambda: RQBackend(redis_url).workers == 2, 30, "both workers to register")
     keys = FarmKeys()
-    view, _ = farm_manager.submit(_animation(3, slow_scene()))
+    view, _ = farm_manager.submit(animation(3, slow_scene()))
     lease = wait_for(lambda: next(conn.scan_iter(keys.lease("*")), None), 30, "a frame to start")
     victim = conn.get(lease).decode()
     pid = int(victim.rsplit("-", 1)[1])
@@ -541,7 +527,7 @@ def test_retry_and_idempotent_resubmission_on_the_farm(
     m.start()
     try:
         workers.start(1)
-        doc = _animation(3, tiny_scene())
+        doc = animation(3, tiny_scene())
         view, created = m.submit(doc, "shot-7-v1")
         again, created_again = m.submit(doc, "shot-7-v1")
         assert created and not created_again and again.id == view.id

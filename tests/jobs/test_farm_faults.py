@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -27,7 +28,6 @@ from isomarch.server.jobs import farm
 from isomarch.server.jobs.backend import FrameTask, frame_output
 from isomarch.server.jobs.farm import FarmKeys, RQBackend, WorkerContext, rq_job_id
 from isomarch.server.jobs.manager import Event, JobManager
-from isomarch.server.jobs.model import JobDocument
 from isomarch.server.jobs.states import FrameState, JobState
 from isomarch.server.render.engine import Renderer
 
@@ -36,6 +36,7 @@ from tests.jobs.farm_helpers import (
     MiniManager,
     RedisServer,
     Workers,
+    animation,
     free_port,
     march_scene,
     require_redis_server,
@@ -51,6 +52,17 @@ OUTAGE_S = 10.0
 
 require_redis_server()  # skips this module without the binary; fails it under CI
 pytestmark = pytest.mark.farm
+
+
+def _run_burst_worker(ctx: WorkerContext) -> None:
+    """farm.run_worker in this process until the queue is empty; RQ installs its own SIGINT and
+    SIGTERM handlers, which are put back as they were."""
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        farm.run_worker(ctx, FarmKeys(), burst=True, logging_level="WARNING")
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
 
 
 @pytest.fixture
@@ -75,20 +87,6 @@ def _redis(servers: list[RedisServer], tmp_path: Path, *, persist: bool) -> Redi
     servers.append(server)
     server.start()
     return server
-
-
-def _animation(n: int, base: dict[str, Any]) -> JobDocument:
-    return JobDocument.model_validate(
-        {
-            "scene": base,
-            "animate": {
-                "count": n,
-                "tracks": [
-                    {"path": "/camera/position", "from": [-1.0, 0.0, 4.0], "to": [1.0, 0.5, 4.0]}
-                ],
-            },
-        }
-    )
 
 
 def _names(procs: list[subprocess.Popen]) -> set[str]:
@@ -159,7 +157,7 @@ def test_workers_survive_a_redis_restart_mid_job(
     srv = _redis(servers, tmp_path, persist=True)
     m, workers, procs = _farm(farm_run, srv.url, root, tmp_path)
     pids = [p.pid for p in procs]
-    view, _ = m.submit(_animation(16, march_scene(steps=1024)))
+    view, _ = m.submit(animation(16, march_scene(steps=1024)))
     wait_for(
         lambda: _counts(m, view.id)["done"] >= 1 and _counts(m, view.id)["running"] >= 1,
         60,
@@ -198,7 +196,7 @@ def test_a_redis_that_lost_its_data_charges_no_failure(
     charged a failure, and the job finishes on the same workers."""
     srv = _redis(servers, tmp_path, persist=False)
     m, workers, procs = _farm(farm_run, srv.url, root, tmp_path)
-    view, _ = m.submit(_animation(12, march_scene()))
+    view, _ = m.submit(animation(12, march_scene()))
     wait_for(
         lambda: _counts(m, view.id)["done"] >= 1 and _counts(m, view.id)["running"] >= 1,
         60,
@@ -243,7 +241,7 @@ def test_a_running_frame_whose_lease_redis_lost_goes_back_uncharged(
     m.start()
     c = redis.Redis.from_url(srv.url)
     try:
-        view, _ = m.submit(_animation(1, tiny_scene()))
+        view, _ = m.submit(animation(1, tiny_scene()))
         key = f"{view.id}/0/1"
         queue = Queue(farm.DEFAULT_QUEUE, connection=c)
         wait_for(lambda: queue.job_ids == [rq_job_id(key)], 10, "the task on RQ")
@@ -360,7 +358,7 @@ def test_a_frame_past_its_time_limit_is_failed_and_its_worker_stops_it(
     m, workers, (proc,) = _farm(
         farm_run, srv.url, root, tmp_path, n=1, time_limit_s=1.0, max_failures=2
     )
-    view, _ = m.submit(_animation(1, march_scene(1024, 768, steps=512, octaves=6)))
+    view, _ = m.submit(animation(1, march_scene(1024, 768, steps=512, octaves=6)))
     events = run_to_end(m, view.id, timeout=120)
 
     job = m.get(view.id)
@@ -383,7 +381,7 @@ def test_a_frame_past_its_time_limit_is_failed_and_its_worker_stops_it(
         assert rq_job.return_value() == "canceled"
     c.close()
     # and it is free for the next frame
-    after, _ = m.submit(_animation(1, tiny_scene()))
+    after, _ = m.submit(animation(1, tiny_scene()))
     run_to_end(m, after.id, timeout=60)
     assert m.get(after.id, frames=False).state is JobState.done
     assert proc.poll() is None
@@ -431,7 +429,6 @@ def test_the_worker_s_supervisor_starts_rq_s_loop_again(
     """RQ's loop ends when Redis fails it between frames (here: a connection error right after
     a frame, and a teardown that cannot reach Redis either, as when it is gone): run_worker
     waits for Redis, marks the old RQ worker dead, and goes on in the same process."""
-    import signal
 
     srv = _redis(servers, tmp_path, persist=False)
     conn = redis.Redis.from_url(srv.url)
@@ -458,13 +455,8 @@ def test_the_worker_s_supervisor_starts_rq_s_loop_again(
         return Flaky
 
     monkeypatch.setattr(farm, "worker_class", flaky)
-    ctx = WorkerContext(renderer=pocl, storage_root=root, connection=conn, name="sup-1")
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        farm.run_worker(ctx, FarmKeys(), burst=True, logging_level="WARNING")
-    finally:
-        for s, h in handlers.items():
-            signal.signal(s, h)
+    _run_burst_worker(WorkerContext(renderer=pocl, storage_root=root, connection=conn,
+                                    name="sup-1"))
     assert broke == ["execute", "teardown"]
     reports = [farm.report_from_json(r) for r in conn.lrange(FarmKeys().reports, 0, -1)]
     assert sorted(r.frame for r in reports if r.kind == "done") == [0, 1, 2]
@@ -481,7 +473,6 @@ def test_frames_submitted_while_redis_is_away_are_enqueued_when_it_is_back(
     """The manager's dispatch during an outage is not refused (which would cost an attempt
     and log a traceback per frame and pass): the backend keeps the tasks and enqueues them
     once Redis answers; they render, and nothing is counted against them."""
-    import signal
 
     from rq import Queue
 
@@ -499,13 +490,8 @@ def test_frames_submitted_while_redis_is_away_are_enqueued_when_it_is_back(
         want = sorted(rq_job_id(t.key) for t in mm.tasks.values())
         wait_for(lambda: sorted(queue.job_ids) == want, 10, "the tasks enqueued")
         assert mm.reports == []
-        ctx = WorkerContext(renderer=pocl, storage_root=root, connection=conn, name="late-1")
-        handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            farm.run_worker(ctx, FarmKeys(), burst=True, logging_level="WARNING")
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
+        _run_burst_worker(WorkerContext(renderer=pocl, storage_root=root, connection=conn,
+                                        name="late-1"))
         mm.wait(mm.finished, 20, "both frames done")
         assert [(k, st.state, st.attempts, st.failures) for k, st in mm.frames.items()] == [
             (0, FrameState.done, 1, 0),
