@@ -731,7 +731,7 @@ paths:
     get:
       tags:
       - jobs
-      summary: One frame of a job, as an OpenEXR file, once it is done
+      summary: One frame of a job, as an OpenEXR file (or a PNG preview of it), once it is done
       operationId: fetchJobFrame
       security:
       - bearerAuth: []
@@ -762,17 +762,34 @@ paths:
           - type: string
           - type: 'null'
           title: If-None-Match
+      - name: size
+        in: query
+        required: false
+        description: 'With Accept: image/png, the preview''s longest side in pixels: the frame is shrunk
+          to it (aspect ratio kept, the other side rounded, each preview pixel the area average of the
+          frame''s linear pixels), never enlarged. Ignored for EXR.'
+        schema:
+          type: integer
+          minimum: 1
+          maximum: 4096
       responses:
         '200':
-          description: The frame's OpenEXR file, as the worker wrote it.
+          description: The frame's OpenEXR file, as the worker wrote it; or, when Accept ranks image/png
+            higher, a tone-mapped sRGB PNG preview of its beauty (what POST /v1/render answers for image/png),
+            shrunk to the query parameter size if given.
           content:
             image/x-exr:
               schema:
                 type: string
                 format: binary
+            image/png:
+              schema:
+                type: string
+                format: binary
           headers:
             ETag:
-              description: the SHA-256 of the file, quoted
+              description: the SHA-256 of the EXR file, quoted; for a PNG preview the same hash with '-png'
+                and the size (or 'full') after it
               schema:
                 type: string
             X-Isomarch-Frame:
@@ -798,6 +815,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Error'
+        '406':
+          description: 'The Accept header allows neither image/x-exr nor image/png (field: Accept).'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
         '409':
           description: 'The frame is not done: the message and X-Isomarch-Frame-State give its state (queued,
             running, failed or canceled). Retry-After is set while it is queued or running; a failed or
@@ -816,7 +839,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Error'
         '422':
-          description: job_id is not a job id, or frame is not an integer.
+          description: job_id is not a job id, frame is not an integer, or size is out of range.
           content:
             application/json:
               schema:

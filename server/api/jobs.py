@@ -44,10 +44,20 @@ from ..jobs.manager import (
 )
 from ..jobs.model import FrameChecker, FrameInvalid, JobDocument, WorkLimit
 from ..jobs.states import FrameState, JobState
+from ..render.exr import decode_exr
 from ..render.prep import UnrenderableScene
+from ..render.preview import PNG_MEDIA_TYPE, png_preview
 from .deps import Service, ServiceDep
 from .errors import ApiError, unrenderable_error, validation_api_error
-from .render import EXR_MEDIA_TYPE, check_cheap_limits, check_cost_limits
+from .render import (
+    EXR_MEDIA_TYPE,
+    SIZE_PARAMETER,
+    check_cheap_limits,
+    check_cost_limits,
+    negotiate_image,
+    not_acceptable,
+    preview_size,
+)
 from .schemas import (
     FrameCounts,
     Job,
@@ -174,16 +184,25 @@ JOB_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 FRAME_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {
-        "description": "The frame's OpenEXR file, as the worker wrote it.",
-        "content": {EXR_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+        "description": "The frame's OpenEXR file, as the worker wrote it; or, when Accept "
+        "ranks image/png higher, a tone-mapped sRGB PNG preview of its beauty (what POST "
+        "/v1/render answers for image/png), shrunk to the query parameter size if given.",
+        "content": {
+            EXR_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
+            PNG_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
+        },
         "headers": {
-            "ETag": header_doc("the SHA-256 of the file, quoted"),
+            "ETag": header_doc(
+                "the SHA-256 of the EXR file, quoted; for a PNG preview the same hash with "
+                "'-png' and the size (or 'full') after it"
+            ),
             "X-Isomarch-Frame": header_doc("the frame number", "integer"),
         },
     },
     304: {"description": "If-None-Match names the frame's ETag: the file has not changed."},
     401: _401,
     404: error_doc("No job with that id, or the job has no frame with that number."),
+    406: error_doc("The Accept header allows neither image/x-exr nor image/png (field: Accept)."),
     409: error_doc(
         "The frame is not done: the message and X-Isomarch-Frame-State give its state "
         "(queued, running, failed or canceled). Retry-After is set while it is queued or "
@@ -193,7 +212,7 @@ FRAME_RESPONSES: dict[int | str, dict[str, Any]] = {
             "X-Isomarch-Frame-State": header_doc("the frame's state"),
         },
     ),
-    422: error_doc("job_id is not a job id, or frame is not an integer."),
+    422: error_doc("job_id is not a job id, frame is not an integer, or size is out of range."),
     500: _500,
 }
 
@@ -623,13 +642,15 @@ def _not_ready(job_id: str, exc: FrameNotReady, view: JobView) -> ApiError:
 @router.get(
     "/jobs/{job_id}/frames/{frame}",
     operation_id="fetchJobFrame",
-    summary="One frame of a job, as an OpenEXR file, once it is done",
+    summary="One frame of a job, as an OpenEXR file (or a PNG preview of it), once it is done",
     response_class=Response,
     responses=FRAME_RESPONSES,
+    openapi_extra={"parameters": [SIZE_PARAMETER]},
 )
 async def fetch_job_frame(
     job_id: JobId,
     frame: Annotated[int, Path(description="the frame number, from 0")],
+    request: Request,
     svc: ServiceDep,
     if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
 ) -> Response:
@@ -643,6 +664,11 @@ async def fetch_job_frame(
     )
     if not 0 <= frame < view.frame_count:
         raise missing
+    accept = request.headers.get("accept")
+    media_type = negotiate_image(accept)  # the EXR, or a PNG preview (as POST /v1/render)
+    if media_type is None:
+        raise not_acceptable(accept)
+    size = preview_size(request)
     try:
         path = await _call(svc.jobs.frame_path, job_id, frame)
         data = await _call(path.read_bytes)
@@ -653,10 +679,14 @@ async def fetch_job_frame(
     except JobNotFound:
         raise _not_found(job_id) from None
     etag = _etag(data)
-    headers = {"ETag": etag, "X-Isomarch-Frame": str(frame)}
+    if media_type == PNG_MEDIA_TYPE:  # one ETag per (file, size): a preview is made from it
+        etag = f'{etag[:-1]}-png-{size if size is not None else "full"}"'
+    headers = {"ETag": etag, "X-Isomarch-Frame": str(frame), "Vary": "Accept"}
     if if_none_match is not None and etag in {t.strip() for t in if_none_match.split(",")}:
         return Response(status_code=304, headers=headers)
-    return Response(content=data, media_type=EXR_MEDIA_TYPE, headers=headers)
+    if media_type == PNG_MEDIA_TYPE:
+        data = await _call(lambda: png_preview(decode_exr(data)[1], size))
+    return Response(content=data, media_type=media_type, headers=headers)
 
 
 # -- the streams
