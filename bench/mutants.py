@@ -72,13 +72,13 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         name="dropped-brick",
-        file="server/render/engine.py",
+        file="server/render/grid.py",
         original="table[ids[stored]] = np.nonzero(stored)[0].astype(np.int32)",
         replacement="table[ids[stored][:-1]] = np.nonzero(stored)[0][:-1].astype(np.int32)",
         tests=(
             "tests/render/test_engine.py::test_front_keeps_every_brick_the_dense_grid_finds_alive",
         ),
-        why="_corners: the last alive brick never reaches the brick table",
+        why="Preparation._corners: the last alive brick never reaches the brick table",
     ),
     Mutant(
         name="classify-crossing-closed",
@@ -106,13 +106,13 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         name="tighten-drops-last-layer",
-        file="server/render/engine.py",
+        file="server/render/grid.py",
         original="hi = np.minimum((hot.max(axis=0) + 1) * lat.brick_size, prep.box_hi)",
         replacement="hi = np.minimum(hot.max(axis=0) * lat.brick_size, prep.box_hi)",
         tests=(
             "tests/kernels/test_bounds.py::test_tightened_box_holds_every_point_above_threshold",
         ),
-        why="Renderer._tighten: the tightened box loses its last layer of coarse boxes",
+        why="Preparation._tighten: the tightened box loses its last layer of coarse boxes",
     ),
     # the grid's render kernel (issue 9: the first hit, always)
     Mutant(

@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from ..render.scene import Scene
+from ..render.spec import KernelSpec
 from .backend import Backend, FrameReport, FrameTask, frame_output
 from .model import JobDocument, check_frames, merge_patch
 from .states import (
@@ -786,11 +787,9 @@ def document_hash(document: dict[str, Any]) -> str:
 
 
 def frame_spec(scene: Scene) -> str:
-    """The facts of a scene that select kernel code (what KernelSpec keys on), as text: the
-    job's frames share it unless they animate one of them."""
-    noise = scene.field.noise is not None and scene.field.noise.amplitude > 0
-    channels = ",".join(c.value for c in scene.render.channels)
-    return f"{scene.field.falloff.value}/noise={int(noise)}/{scene.render.method}/{channels}"
+    """The facts of a scene that select kernel code (render/spec.py, which imports no OpenCL),
+    as text: the job's frames share it unless they animate one of them."""
+    return KernelSpec.for_scene(scene).key()
 
 
 def _disk_full_report(error: Any) -> bool:

@@ -3,7 +3,7 @@
 ``im_box_bounds`` (kernels/im_grid.cl) must hold every value of D over its box, and
 ``im_classify`` must never close (0) a box where F exceeds T, nor call (1) one interior where F
 falls below T: the octree front, the vertex front and the box tightening all drop whatever those
-two rule out. The tightened box (``Renderer.field_prep``) must hold every point where F > T.
+two rule out. The tightened box (``Preparation.field_bound``) must hold every point where F > T.
 
 Tolerances are float32's: D within ``TOL_REL * A + TOL_ABS * (S + T)`` of [lo, hi], where A is
 the float64 sum over the box's vertices of |s_i| k(q) at their nearest point of the box (the
@@ -18,9 +18,10 @@ import numpy as np
 import pyopencl as cl
 import pytest
 from isomarch.server.render import prep as P
-from isomarch.server.render.program import KernelSpec, kernel_dir
+from isomarch.server.render.grid import field_args
 from isomarch.server.render.reference import falloff_kernel, field_value
 from isomarch.server.render.scene import Scene
+from isomarch.server.render.spec import KernelSpec, kernel_dir
 
 SRC = r"""
 #include "im_entry.cl"
@@ -206,22 +207,22 @@ def run_bounds(renderer, scene: Scene, prep: P.FieldPrep, bins: P.Bins, boxes: n
     """Kernel (lo, hi) of D and the verdict of im_classify for each box."""
     spec = KernelSpec.for_scene(scene)
     kern = bounds_kernel(renderer, spec)
-    fargs = renderer._field_args(scene, spec, prep, bins)
+    fargs = field_args(renderer.dev, scene, spec, prep, bins)
     n = boxes.shape[0]
     b4 = np.zeros((2, n, 4), np.float32)
     b4[0, :, :3], b4[1, :, :3] = boxes[:, 0], boxes[:, 1]
     out = np.empty((n, 2), np.float32)
     cls = np.empty(n, np.uint8)
-    ob, cb = renderer._out(out.nbytes), renderer._out(cls.nbytes)
+    ob, cb = renderer.dev.out(out.nbytes), renderer.dev.out(cls.nbytes)
     nlo, nhi = prep.noise_range
     kern(
         renderer.queue,
         (n,),
         None,
         *fargs,
-        renderer._buf(b4[0]),
-        renderer._buf(b4[1]),
-        renderer._buf(box_bins(bins, boxes)),
+        renderer.dev.buf(b4[0]),
+        renderer.dev.buf(b4[1]),
+        renderer.dev.buf(box_bins(bins, boxes)),
         np.int32(n),
         np.float32(nlo),
         np.float32(nhi),
@@ -389,13 +390,12 @@ SCAN = 64
 
 @pytest.mark.parametrize("name", list(TIGHT_SCENES))
 def test_tightened_box_holds_every_point_above_threshold(pocl, name):
-    """Renderer.field_prep shrinks the analytic box to the coarse boxes whose bound reaches T:
+    """Preparation.field_bound shrinks the analytic box to the coarse boxes whose bound reaches T:
     over a dense scan of the analytic box, every sample with F > T lies in the tightened one."""
     scene = TIGHT_SCENES[name]()
     T = scene.field.threshold
-    spec = KernelSpec.for_scene(scene)
     prep0 = P.prepare_field(scene)
-    tight = pocl.field_prep(scene, spec, pocl.programs.get(spec))
+    tight = pocl.preparation(scene).field_bound()
     assert not prep0.empty and not tight.empty
     g = [np.linspace(0.0, hi, SCAN) for hi in prep0.box_hi]
     local = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)

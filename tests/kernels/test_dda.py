@@ -7,7 +7,7 @@ import pyopencl as cl
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from isomarch.server.render.program import kernel_dir
+from isomarch.server.render.spec import kernel_dir
 
 SRC = r"""
 #include "im_config.h"

@@ -10,9 +10,10 @@ import pyopencl as cl
 import pytest
 from isomarch.server.render import noise as npnoise
 from isomarch.server.render import prep as P
-from isomarch.server.render.program import BRICK, KernelSpec, kernel_dir
+from isomarch.server.render.grid import field_args
 from isomarch.server.render.reference import field_gradient, field_value
 from isomarch.server.render.scene import Scene
+from isomarch.server.render.spec import BRICK, KernelSpec, kernel_dir
 
 TEST_KERNELS = r"""
 #include "im_entry.cl"
@@ -80,16 +81,16 @@ def eval_kernel(renderer, scene: Scene, world_pts: np.ndarray):
     prep = P.prepare_field(scene)
     lat = P.make_lattice(prep.box_hi, 32, BRICK)
     bins = P.build_bins(prep, lat)
-    fargs = renderer._field_args(scene, spec, prep, bins)
+    fargs = field_args(renderer.dev, scene, spec, prep, bins)
     prg = build(renderer, spec)
     n = world_pts.shape[0]
     pts = np.zeros((n, 4), np.float32)
     pts[:, :3] = world_pts - prep.origin
     out = np.empty((n, 4), np.float32)
     plain = np.empty(n, np.float32)
-    ob = renderer._out(out.nbytes)
-    pb = renderer._out(plain.nbytes)
-    prg.t_field(renderer.queue, (n,), None, *fargs, renderer._buf(pts), np.int32(n), ob, pb)
+    ob = renderer.dev.out(out.nbytes)
+    pb = renderer.dev.out(plain.nbytes)
+    prg.t_field(renderer.queue, (n,), None, *fargs, renderer.dev.buf(pts), np.int32(n), ob, pb)
     cl.enqueue_copy(renderer.queue, out, ob)
     cl.enqueue_copy(renderer.queue, plain, pb)
     # points handed to the kernel are float32 in the local frame: compare at those points
@@ -136,8 +137,8 @@ def test_perlin_matches_reference(pocl):
     pts = np.zeros((c.shape[0], 4), np.float32)
     pts[:, :3] = c
     out = np.empty_like(pts)
-    ob = pocl._out(out.nbytes)
-    prg.t_perlin(pocl.queue, (c.shape[0],), None, pocl._buf(pts), np.int32(c.shape[0]), ob)
+    ob = pocl.dev.out(out.nbytes)
+    prg.t_perlin(pocl.queue, (c.shape[0],), None, pocl.dev.buf(pts), np.int32(c.shape[0]), ob)
     cl.enqueue_copy(pocl.queue, out, ob)
     exact = pts[:, :3].astype(np.float64)
     val, grad = npnoise.perlin_gradient(exact)

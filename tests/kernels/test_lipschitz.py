@@ -12,9 +12,10 @@ import numpy as np
 import pyopencl as cl
 import pytest
 from isomarch.server.render import prep as P
-from isomarch.server.render.program import BRICK, KernelSpec, kernel_dir
+from isomarch.server.render.grid import field_args
 from isomarch.server.render.reference import field_value
 from isomarch.server.render.scene import Scene
+from isomarch.server.render.spec import BRICK, KernelSpec, kernel_dir
 
 SRC = r"""
 #include "im_entry.cl"
@@ -72,7 +73,7 @@ def test_lipschitz_bound_holds_on_dense_samples(pocl, case):
     prep = P.prepare_field(scene)
     lat = P.make_lattice(prep.box_hi, 32, BRICK)
     bins = P.build_bins(prep, lat)
-    fargs = pocl._field_args(scene, spec, prep, bins)
+    fargs = field_args(pocl.dev, scene, spec, prep, bins)
     prg = cl.Program(pocl.ctx, SRC).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
     rng = np.random.default_rng(9)
     n = 400
@@ -88,9 +89,9 @@ def test_lipschitz_bound_holds_on_dense_samples(pocl, case):
     binsel = np.empty(n, np.int32)
     seg_buf = cl.Buffer(pocl.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
                         hostbuf=seg)
-    ob, bb = pocl._out(out.nbytes), pocl._out(binsel.nbytes)
+    ob, bb = pocl.dev.out(out.nbytes), pocl.dev.out(binsel.nbytes)
     kern = cl.Kernel(prg, "t_lip")
-    kern(pocl.queue, (n,), None, *fargs, pocl._buf(o), pocl._buf(d), seg_buf, ob, bb)
+    kern(pocl.queue, (n,), None, *fargs, pocl.dev.buf(o), pocl.dev.buf(d), seg_buf, ob, bb)
     cl.enqueue_copy(pocl.queue, out, ob)
     cl.enqueue_copy(pocl.queue, seg, seg_buf)
     checked = 0

@@ -8,8 +8,9 @@ import pyopencl as cl
 import pyopencl.cltypes as clt
 import pytest
 from isomarch.server.render import prep as P
-from isomarch.server.render.program import BRICK, KernelSpec, kernel_dir
+from isomarch.server.render.grid import field_args
 from isomarch.server.render.scene import Falloff, Scene
+from isomarch.server.render.spec import BRICK, KernelSpec, kernel_dir
 
 SRC = r"""
 #include "im_entry.cl"
@@ -79,8 +80,8 @@ def test_cell_cubic_is_the_trilinear_interpolant_along_the_segment(program):
     ua[:, :3][face] = ub[:, :3][face] = rng.integers(0, 2, face.sum())
     cub = np.empty((n, 5), np.float32)
     tri = np.empty((n, 5), np.float32)
-    bufs = [pocl._buf(corners.ravel()), pocl._buf(ua), pocl._buf(ub)]
-    ob, tb = pocl._out(cub.nbytes), pocl._out(tri.nbytes)
+    bufs = [pocl.dev.buf(corners.ravel()), pocl.dev.buf(ua), pocl.dev.buf(ub)]
+    ob, tb = pocl.dev.out(cub.nbytes), pocl.dev.out(tri.nbytes)
     _run(pocl, prg["t_cubic"], n, *bufs, ob, tb)
     cl.enqueue_copy(pocl.queue, cub, ob)
     cl.enqueue_copy(pocl.queue, tri, tb)
@@ -122,8 +123,8 @@ def test_first_root_is_the_smallest_real_root_in_the_cell(program):
     inside = (f0 > 0).astype(np.int32)
     out = np.empty(n, np.float32)
     after = np.empty(n, np.float32)
-    ob, ab = pocl._out(out.nbytes), pocl._out(after.nbytes)
-    _run(pocl, prg["t_first_root"], n, pocl._buf(poly), pocl._buf(inside), ob, ab)
+    ob, ab = pocl.dev.out(out.nbytes), pocl.dev.out(after.nbytes)
+    _run(pocl, prg["t_first_root"], n, pocl.dev.buf(poly), pocl.dev.buf(inside), ob, ab)
     cl.enqueue_copy(pocl.queue, out, ob)
     cl.enqueue_copy(pocl.queue, after, ab)
     checked = 0
@@ -176,14 +177,14 @@ def test_refinement_finds_the_true_root_up_to_cells_away(program, offset_cells):
     prep = P.prepare_field(scene)
     lat = P.make_lattice(prep.box_hi, 40, BRICK)
     bins = P.build_bins(prep, lat)
-    fargs = pocl._field_args(scene, KernelSpec.for_scene(scene), prep, bins)
+    fargs = field_args(pocl.dev, scene, KernelSpec.for_scene(scene), prep, bins)
     o = np.array([0.0, 0.0, 5.0]) - prep.origin
     d = np.array([0.0, 0.0, -1.0])
     t_true = 5.0 - np.sqrt(0.5)
     t = np.array([t_true + offset_cells * lat.cell], np.float32)
     out = np.empty(1, np.float32)
-    ob = pocl._out(4)
-    _run(pocl, prg["t_refine"], 1, *fargs, _f4(o), _f4(d), pocl._buf(t), np.int32(0),
+    ob = pocl.dev.out(4)
+    _run(pocl, prg["t_refine"], 1, *fargs, _f4(o), _f4(d), pocl.dev.buf(t), np.int32(0),
          np.float32(lat.cell), ob)
     cl.enqueue_copy(pocl.queue, out, ob)
     # 8 safeguarded regula falsi steps from a bracket up to 2 cells long: within 1/500 of a

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pyopencl as cl
-from isomarch.server.render.program import KernelSpec
 from isomarch.server.render.scene import Channel, Falloff, Scene
+from isomarch.server.render.spec import KernelSpec
 
 DOC = {
     "mesh": {"vertices": [[0, 0, 0]], "radius": 1.0},

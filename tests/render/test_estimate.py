@@ -6,8 +6,8 @@ import copy
 
 import numpy as np
 import pytest
-from isomarch.server.render.program import KernelSpec
 from isomarch.server.render.scene import Scene
+from isomarch.server.render.spec import KernelSpec
 
 from .helpers import MINIMAL
 

@@ -12,8 +12,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from isomarch.server.render import prep as P
 from isomarch.server.render.lattice import LADDER_STEPS, ladder_cell, world_lattice
-from isomarch.server.render.program import BRICK
 from isomarch.server.render.scene import Scene
+from isomarch.server.render.spec import BRICK
 
 from .helpers import MINIMAL
 

@@ -96,6 +96,6 @@ def test_no_miss_code_is_compiled_only_when_asked(pocl):
 
 
 def _spec(no_miss: bool):
-    from isomarch.server.render.program import KernelSpec
+    from isomarch.server.render.spec import KernelSpec
 
     return KernelSpec.for_scene(_scene("neck", grid={"no_miss": no_miss}))

@@ -1,0 +1,123 @@
+"""One OpenCL device: its context, a profiling queue, built programs, buffers and launches.
+
+The stages of a frame (grid.py, trace.py) reach the device only through :class:`Device`, which
+keeps the profiling event of every launch so a frame's stats can say how long each kernel ran.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyopencl as cl
+import pyopencl.cltypes as clt
+
+from .program import BuiltProgram, ProgramCache
+
+
+class RenderCancelled(Exception):
+    """Raised between launches when a render's cancel hook returned True."""
+
+
+def list_devices() -> list[dict[str, str | bool]]:
+    """Every OpenCL device of every platform, with the one :class:`Device` picks by default."""
+    out: list[dict[str, str | bool]] = []
+    default = choose_device(None)
+    for plat in cl.get_platforms():
+        for dev in plat.get_devices():
+            out.append(
+                {
+                    "platform": plat.name,
+                    "device": dev.name.strip(),
+                    "type": cl.device_type.to_string(dev.type),
+                    "version": dev.version,
+                    "compute_units": str(dev.max_compute_units),
+                    "global_mem_bytes": str(dev.global_mem_size),
+                    "selected": dev.int_ptr == default.int_ptr,
+                }
+            )
+    return out
+
+
+def choose_device(device: str | None) -> cl.Device:
+    """PoCL's CPU device by default; else the first device whose platform or name contains
+    ``device`` (case-insensitive), e.g. "nvidia", "pocl", "cuda", "gpu"."""
+    plats = cl.get_platforms()
+    if not plats:
+        raise RuntimeError("no OpenCL platform found (is pocl-binary-distribution installed?)")
+    want = (device or "pocl").lower()
+    for plat in plats:
+        for dev in plat.get_devices():
+            names = f"{plat.name} {dev.name} {cl.device_type.to_string(dev.type)}".lower()
+            if want in names or (want == "pocl" and "portable computing language" in names):
+                return dev
+    if device is None:
+        return plats[0].get_devices()[0]
+    raise ValueError(f"no OpenCL device matches {device!r}")
+
+
+def f4(v: np.ndarray | tuple[float, ...], w: float = 0.0) -> np.ndarray:
+    """A float4 kernel argument from three coordinates (and w)."""
+    return clt.make_float4(float(v[0]), float(v[1]), float(v[2]), float(w))
+
+
+def i4(v: tuple[int, ...] | np.ndarray) -> np.ndarray:
+    """An int4 kernel argument from three integers."""
+    return clt.make_int4(int(v[0]), int(v[1]), int(v[2]), 0)
+
+
+class Device:
+    """An OpenCL context and in-order profiling queue on one device, and its program cache."""
+
+    def __init__(self, selector: str | None = None, cache_dir: str | None = None) -> None:
+        self.device = choose_device(selector)
+        self.ctx = cl.Context([self.device])
+        # profiling events time each kernel of a frame (stats["kernel_s"]); PoCL's cost is a
+        # pair of timestamps per launch
+        self.queue = cl.CommandQueue(
+            self.ctx, properties=cl.command_queue_properties.PROFILING_ENABLE
+        )
+        self.programs = ProgramCache(self.ctx, cache_dir)
+        self.name = f"{self.device.platform.name}: {self.device.name.strip()}"
+        self._events: list[tuple[str, cl.Event]] = []
+
+    def buf(self, arr: np.ndarray) -> cl.Buffer:
+        """A read-only device copy of ``arr`` (one element when it is empty)."""
+        arr = np.ascontiguousarray(arr)
+        if arr.nbytes == 0:
+            arr = np.zeros(1, dtype=arr.dtype)
+        return cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=arr)
+
+    def out(self, nbytes: int) -> cl.Buffer:
+        """A read-write device buffer of ``nbytes`` (at least 4)."""
+        return cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+
+    def read(self, host: np.ndarray, buf: cl.Buffer) -> np.ndarray:
+        """Copies ``buf`` into ``host`` (blocking) and returns it."""
+        cl.enqueue_copy(self.queue, host, buf)
+        return host
+
+    def launch(self, built: BuiltProgram, name: str, size: tuple[int, ...], *args) -> cl.Event:
+        """Enqueues kernel ``name`` over ``size`` work-items; its event is kept for the frame's
+        per-kernel times."""
+        ev = built.kernels[name](self.queue, size, None, *args)
+        self._events.append((name, ev))
+        return ev
+
+    def finish(self) -> None:
+        self.queue.finish()
+
+    def forget_events(self) -> None:
+        """Drops the kept events (those of a cancelled frame, or of a preparation only)."""
+        self._events.clear()
+
+    def kernel_times(self) -> dict[str, float]:
+        """Seconds each kernel ran since the last call (from the profiling events), by kernel
+        name; the events are then dropped."""
+        out: dict[str, float] = {}
+        for name, ev in self._events:
+            try:
+                s = (ev.profile.end - ev.profile.start) * 1e-9
+            except cl.Error:  # a device that does not profile: no time rather than a failure
+                continue
+            out[name] = out.get(name, 0.0) + s
+        self._events.clear()
+        return out
