@@ -1146,17 +1146,52 @@ paths:
     get:
       tags:
       - service
-      summary: Liveness, render queue, job queue and limits
+      summary: 'Liveness and readiness: status, reasons, render queue, job queue and limits'
+      description: 'Always open (no token). ''status'' is ''ok'', or ''degraded'' with ''reasons'' (component
+        and words: the job store''s or the frames'' disk full, under min_free_disk_bytes or not writable;
+        in farm mode Redis not answering, or no worker with a live heartbeat). The checks are cheap: a
+        probe may ask every second.
+
+
+        Without ''strict'' the answer is 200 even while degraded: a liveness probe (restarting the service
+        mends neither a full disk nor a Redis outage). With strict=1 it is a readiness probe for load
+        balancers and orchestrators: while degraded it answers 503, with the Error body (code ''degraded'',
+        every reason in its message).'
       operationId: fetchHealth
+      parameters:
+      - name: strict
+        in: query
+        required: false
+        schema:
+          type: boolean
+          description: 'readiness: answer 503 (the Error body, code ''degraded'') while degraded; without
+            it, 200 with the Health body whatever the status (liveness)'
+          default: false
+          title: Strict
+        description: 'readiness: answer 503 (the Error body, code ''degraded'') while degraded; without
+          it, 200 with the Health body whatever the status (liveness)'
       responses:
         '200':
-          description: Successful Response
+          description: 'ok, or (without strict) degraded: the Health body says which'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Health'
+        '422':
+          description: strict is not a boolean (1, 0, true, false...).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
         '500':
           description: An unexpected error.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '503':
+          description: 'strict=1 and the service is degraded: code ''degraded'', the message gives every
+            reason as ''component: reason'' (without strict, the Health body has them by component)'
           content:
             application/json:
               schema:
@@ -1376,6 +1411,7 @@ components:
           - not_ready
           - not_acceptable
           - insufficient_storage
+          - degraded
           - internal_error
           title: Code
           description: machine-readable error kind
@@ -1575,15 +1611,22 @@ components:
           - ok
           - degraded
           title: Status
-          description: '''ok'', or ''degraded'' while something needs an operator: the disk of the job
-            store or of the frames is full (a write failed with no success since) or under min_free_disk_bytes;
-            problems says what. The service still answers reads, and renders.'
+          description: '''ok'', or ''degraded'' while something needs an operator (reasons says what):
+            a disk of the job store or of the frames full (a write failed with no success since), under
+            min_free_disk_bytes or not writable; in farm mode Redis unreachable or no live worker. The
+            service still answers reads, and renders.'
+        reasons:
+          items:
+            $ref: '#/components/schemas/HealthReason'
+          type: array
+          title: Reasons
+          description: what makes the status 'degraded', by component (empty when ok)
         problems:
           items:
             type: string
           type: array
           title: Problems
-          description: what makes the status 'degraded', in words (empty when ok)
+          description: the reasons' words alone (empty when ok)
         version:
           type: string
           title: Version
@@ -1607,6 +1650,31 @@ components:
       - render_timeout_s
       title: Health
       description: Liveness and readiness of the service.
+    HealthReason:
+      properties:
+        component:
+          type: string
+          enum:
+          - storage
+          - redis
+          - workers
+          title: Component
+          description: 'storage: the job store''s or the frames'' disk (full, under min_free_disk_bytes,
+            or not writable); redis: the farm''s Redis does not answer; workers: no farm worker has a
+            live heartbeat'
+        reason:
+          type: string
+          title: Reason
+          description: what is wrong, and what it stops
+      additionalProperties: false
+      type: object
+      required:
+      - component
+      - reason
+      title: HealthReason
+      description: 'One reason the service is degraded: the part concerned, and what is wrong, in words
+
+        (never a server path or a Redis URL).'
     Job:
       properties:
         id:

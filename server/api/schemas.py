@@ -28,6 +28,7 @@ ErrorCode = Literal[
     "not_ready",
     "not_acceptable",
     "insufficient_storage",
+    "degraded",
     "internal_error",
 ]
 
@@ -110,17 +111,34 @@ class JobsHealth(_Body):
     frames: FrameCounts = Field(description="frames of every stored job, by state")
 
 
+class HealthReason(_Body):
+    """One reason the service is degraded: the part concerned, and what is wrong, in words
+    (never a server path or a Redis URL)."""
+
+    component: Literal["storage", "redis", "workers"] = Field(
+        description="storage: the job store's or the frames' disk (full, under "
+        "min_free_disk_bytes, or not writable); redis: the farm's Redis does not answer; "
+        "workers: no farm worker has a live heartbeat"
+    )
+    reason: str = Field(description="what is wrong, and what it stops")
+
+
 class Health(_Body):
     """Liveness and readiness of the service."""
 
     status: Literal["ok", "degraded"] = Field(
-        description="'ok', or 'degraded' while something needs an operator: the disk of the "
-        "job store or of the frames is full (a write failed with no success since) or under "
-        "min_free_disk_bytes; problems says what. The service still answers reads, and renders."
+        description="'ok', or 'degraded' while something needs an operator (reasons says "
+        "what): a disk of the job store or of the frames full (a write failed with no success "
+        "since), under min_free_disk_bytes or not writable; in farm mode Redis unreachable or "
+        "no live worker. The service still answers reads, and renders."
+    )
+    reasons: list[HealthReason] = Field(
+        default_factory=list,
+        description="what makes the status 'degraded', by component (empty when ok)",
     )
     problems: list[str] = Field(
         default_factory=list,
-        description="what makes the status 'degraded', in words (empty when ok)",
+        description="the reasons' words alone (empty when ok)",
     )
     version: str
     queue: QueueState
