@@ -20,7 +20,7 @@ from typing import Any
 import anyio
 from fastapi import FastAPI
 
-from .api import devices, health, jobs, metrics, render
+from .api import devices, health, jobs, metrics, render, ui
 from .api.deps import Service
 from .api.errors import CatchAllMiddleware, install_handlers
 from .api.observe import HealthStatusMiddleware, Metrics, ObserveMiddleware
@@ -143,7 +143,7 @@ def create_app(
         title="isomarch",
         version=service.version,
         lifespan=lifespan,
-        docs_url="/docs",
+        docs_url=None,  # ui.install serves /docs with local swagger-ui files (no CDN)
         redoc_url=None,
     )
     app.state.service = service
@@ -152,6 +152,7 @@ def create_app(
     install_handlers(app)
     for module in (render, jobs, health, devices, metrics):
         app.include_router(module.router)
+    ui.install(app)  # the job page at /ui and the API docs at /docs, from package files
     install_openapi(app)
     # Last added is outermost: ids and counting see every response, the 500 catch-all included.
     app.add_middleware(HealthStatusMiddleware, problems=lambda: service.jobs.storage.problems())
