@@ -1,11 +1,11 @@
-"""The one place that wires the service: settings -> renderers -> queue, jobs -> routes.
+"""The one place that wires the service: settings -> renderers -> scheduler, jobs -> routes.
 
 ``create_app(settings)`` builds the renderers (one OpenCL context each, made once here, never
-per request), the bounded render queue in front of them, the job manager (its store under
-``settings.data_dir``; in embedded mode its workers render on the same renderers, whose own
-lock keeps one render at a time each), the metrics registry and the routers. The lifespan
-starts the queue, renders the warm-up frame, then starts the jobs (frames left running by a
-stopped service are queued again); on shutdown the jobs stop first, then the queue.
+per request), the scheduler that is the only path to them (render/scheduler.py: renders in its
+interactive lane, embedded job frames in its batch lane), the job manager (its store under
+``settings.data_dir``), the metrics registry and the routers. The lifespan starts the
+scheduler, renders the warm-up frame on each device, then starts the jobs (frames left running
+by a stopped service are queued again); on shutdown the jobs stop first, then the scheduler.
 Tests may hand in renderers they already hold, so that one OpenCL context serves many apps.
 """
 
@@ -25,11 +25,11 @@ from .api.deps import Service
 from .api.errors import CatchAllMiddleware, install_handlers
 from .api.observe import HealthStatusMiddleware, Metrics, ObserveMiddleware
 from .api.openapi import install_openapi
-from .api.pool import RendererLike, RenderPool
 from .jobs.lock import DataDirLock
 from .jobs.manager import JobManager
 from .jobs.wiring import make_manager
 from .render.scene import Scene
+from .render.scheduler import RendererLike, Scheduler
 from .settings import Settings
 
 log = logging.getLogger("isomarch.server")
@@ -76,27 +76,28 @@ def create_app(
 
     if renderers is None:
         renderers = [engine.Renderer(device=selector) for selector in settings.devices]
-    pool = RenderPool(
+    scheduler = Scheduler(
         renderers,
         queue_size=settings.queue_size,
         queue_timeout_s=settings.queue_timeout_s,
         cancelled=engine.RenderCancelled,
     )
     m = Metrics()
-    m.capacity.set(pool.capacity)
+    m.capacity.set(scheduler.capacity)
 
-    def _gauges(p: RenderPool) -> None:
-        m.queue_depth.set(p.waiting)
-        m.running.set(p.running)
+    def _gauges(s: Scheduler) -> None:
+        m.queue_depth.set(s.waiting)
+        m.running.set(s.running)
 
-    pool.on_change = _gauges
+    scheduler.on_change = _gauges
 
     def _manager() -> JobManager:
-        return make_manager(settings, renderers, engine.RenderCancelled)
+        # embedded mode: job frames run on the scheduler's batch lane, behind the renders
+        return make_manager(settings, scheduler, engine.RenderCancelled)
 
     service = Service(
         settings=settings,
-        pool=pool,
+        scheduler=scheduler,
         metrics=m,
         list_devices=list_devices or engine.list_devices,
         selected_devices=[n for n in map(_device_name, renderers) if n],
@@ -125,19 +126,21 @@ def create_app(
 
     @asynccontextmanager
     async def _running(manager: JobManager) -> AsyncIterator[None]:
-        pool.start()
+        scheduler.start()
         if settings.warmup:
             scene = Scene.model_validate(WARMUP_SCENE)
-            for r in pool.renderers:
-                await anyio.to_thread.run_sync(lambda r=r: r.render(scene).to_exr())
-            log.info("warm-up render done on %d renderer(s)", len(pool.renderers))
+            for i in range(len(scheduler.renderers)):
+                await anyio.to_thread.run_sync(
+                    lambda i=i: scheduler.run(lambda r: r.render(scene).to_exr(), device=i)
+                )
+            log.info("warm-up render done on %d renderer(s)", len(scheduler.renderers))
         service.stream_limiter = anyio.CapacityLimiter(STREAM_WAITERS)
         await anyio.to_thread.run_sync(manager.start)
         try:
             yield
         finally:
             await anyio.to_thread.run_sync(manager.stop)
-            pool.stop()
+            scheduler.stop()
 
     app = FastAPI(
         title="isomarch",

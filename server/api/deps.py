@@ -10,9 +10,9 @@ import anyio
 from fastapi import Depends, Request
 
 from ..jobs.manager import JobManager
+from ..render.scheduler import Scheduler
 from ..settings import Settings
 from .observe import Metrics
-from .pool import RenderPool
 
 
 @dataclass
@@ -20,7 +20,8 @@ class Service:
     """Everything create_app() wires together, built once per app."""
 
     settings: Settings
-    pool: RenderPool
+    #: the only path to the devices, for renders and (embedded) job frames alike
+    scheduler: Scheduler
     metrics: Metrics
     list_devices: Callable[[], list[dict[str, Any]]]
     #: names of the devices the renderers run on, to mark them in GET /v1/devices
@@ -31,6 +32,11 @@ class Service:
     #: threads the job streams block in while they wait for news (their own, so that open
     #: streams never take the threads the other routes run on); made by the app's lifespan
     stream_limiter: anyio.CapacityLimiter | None = None
+
+    @property
+    def pool(self) -> Scheduler:
+        """The scheduler, by its old name (health reads it)."""
+        return self.scheduler
 
 
 def get_service(request: Request) -> Service:

@@ -45,15 +45,15 @@ from ..jobs.manager import (
 from ..jobs.model import FrameChecker, FrameInvalid, JobDocument, WorkLimit
 from ..jobs.states import FrameState, JobState
 from ..render.exr import decode_exr
+from ..render.estimate import Estimate, estimate
 from ..render.prep import UnrenderableScene
 from ..render.preview import PNG_MEDIA_TYPE, png_preview
 from .deps import Service, ServiceDep
 from .errors import ApiError, unrenderable_error, validation_api_error
+from .admission import check_cheap_limits, check_cost_limits
 from .render import (
     EXR_MEDIA_TYPE,
     SIZE_PARAMETER,
-    check_cheap_limits,
-    check_cost_limits,
     negotiate_image,
     not_acceptable,
     preview_size,
@@ -466,11 +466,10 @@ def _check_frames(doc: JobDocument, svc: Service) -> list[tuple[str, str]]:
     validated once and each patch against it (model.FrameChecker), so the work and memory of
     a submission grow with its patches, not with frames x scene, and are bounded by
     max_job_expanded_bytes."""
-    estimate = svc.pool.renderers[0].estimate
     checker = FrameChecker(doc.scene, budget=svc.settings.max_job_expanded_bytes)
     # The grid-cell count depends on the mesh, the field and the render settings, never on
     # the camera: frames that differ only in their camera (most animations) share one estimate.
-    estimates: dict[tuple[str, str, str], dict[str, Any]] = {}
+    estimates: dict[tuple[str, str, str], Estimate] = {}
     out: list[tuple[str, str]] = []
     try:
         for k, patch in enumerate(doc.iter_patches()):

@@ -1,9 +1,8 @@
 """The render resource: ``POST /v1/render`` (a frame) and ``POST /v1/render/check`` (its cost).
 
-Both take the same body and refuse the same scenes, so a client can ask check first and know
-that the render will be accepted. The order of the gates is the order of their cost: auth, body
-size and media type while reading, the scene model, the cheap limits (pixels, vertices, march
-steps), then the grid-cell limit from the renderer's estimate, and only then the queue. The
+Both take the same body and refuse the same scenes (the gates of api/admission.py), so a client
+can ask check first and know that the render will be accepted. A render then waits in the
+scheduler's interactive lane (render/scheduler.py), ahead of any job frame. The
 render route answers an OpenEXR file or, when Accept ranks image/png higher, a PNG preview of
 the beauty (render.preview); its Accept (406) and ``size`` (422) are checked once the body is
 read, before the queue. :func:`negotiate_image`, :func:`preview_size` and
@@ -21,20 +20,17 @@ import time
 from collections.abc import Awaitable
 from typing import Any, TypeVar
 
-import anyio
 from fastapi import APIRouter, Request, Response
-from pydantic import ValidationError
 
-from ..render.mesh import AttributeConflict, apply_points
 from ..render.preview import MAX_SIZE, MIN_SIZE, PNG_MEDIA_TYPE, png_preview
 from ..render.scene import Channel, Scene
-from .deps import Service, ServiceDep
-from .errors import ApiError, validation_api_error
-from .meshfile import MeshFileError, TooManyVertices, read_points
-from .pool import Deadline, QueueFull, RendererLike, RenderTimedOut
+from ..render.scheduler import Deadline, QueueFull, RendererLike, RenderTimedOut
+from .admission import admit, body_limits, queue_full_error
+from .deps import ServiceDep
+from .errors import ApiError
 from .schemas import Limits, RenderCheck, error_doc, header_doc
 from .security import Authorized
-from .uploads import BodyLimits, SceneUpload, read_scene_upload
+from .uploads import read_scene_upload
 
 log = logging.getLogger("isomarch.server.api")
 T = TypeVar("T")
@@ -189,120 +185,6 @@ CHECK_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-# -- the gates
-def _body_limits(svc: Service) -> BodyLimits:
-    s = svc.settings
-    return BodyLimits(s.max_body_bytes, s.max_scene_bytes, s.max_mesh_file_bytes)
-
-
-def _limit_error(field: str, message: str, limit: int, setting: str) -> ApiError:
-    return ApiError(
-        422,
-        "limit_exceeded",
-        f"{message} is over the limit of {limit} (setting {setting})",
-        field=field,
-        limit=limit,
-        setting=setting,
-    )
-
-
-def build_scene(upload: SceneUpload, max_vertices: int) -> Scene:
-    """The validated scene; an uploaded mesh file's points replace mesh.vertices, and its
-    per-point radius and strength the document's single numbers (render.mesh.apply_points:
-    a per-vertex list in the document with the same attribute in the file is a 422)."""
-    try:
-        if upload.mesh_file is None:
-            return Scene.model_validate_json(upload.scene_json, strict=True)
-        try:
-            doc = json.loads(upload.scene_json)
-        except (ValueError, UnicodeDecodeError):
-            raise ApiError(
-                422, "validation_error", "the scene part is not valid JSON", field="scene"
-            ) from None
-        if not isinstance(doc, dict) or not isinstance(doc.get("mesh", {}), dict):
-            raise ApiError(
-                422,
-                "validation_error",
-                "the scene part must be a JSON object whose mesh (if given) is an object",
-                field="scene",
-            )
-        try:
-            points = read_points(upload.mesh_file, max_vertices)
-        except TooManyVertices as exc:
-            raise _limit_error(
-                "mesh.vertices", f"{exc.count} vertices", max_vertices, "max_vertices"
-            ) from None
-        except MeshFileError as exc:
-            raise ApiError(422, "validation_error", str(exc), field="mesh") from None
-        try:
-            apply_points(doc, points)
-        except AttributeConflict as exc:
-            raise ApiError(422, "validation_error", str(exc), field=exc.field) from None
-        return Scene.model_validate_json(json.dumps(doc), strict=True)
-    except ValidationError as exc:
-        raise validation_api_error(exc) from None
-
-
-def check_cheap_limits(scene: Scene, svc: Service) -> None:
-    s = svc.settings
-    cam = scene.camera
-    pixels = cam.width * cam.height
-    if pixels > s.max_pixels:
-        raise _limit_error(
-            "camera",
-            f"camera.width * camera.height = {cam.width} * {cam.height} = {pixels} pixels",
-            s.max_pixels,
-            "max_pixels",
-        )
-    n = len(scene.mesh.vertices)
-    if n > s.max_vertices:
-        raise _limit_error("mesh.vertices", f"{n} vertices", s.max_vertices, "max_vertices")
-    if scene.render.method == "march" and scene.render.march.steps > s.max_march_steps:
-        raise _limit_error(
-            "render.march.steps",
-            f"render.march.steps = {scene.render.march.steps}",
-            s.max_march_steps,
-            "max_march_steps",
-        )
-
-
-def check_cost_limits(scene: Scene, estimate: dict[str, Any], svc: Service) -> None:
-    cells = estimate.get("cells_dense")
-    limit = svc.settings.max_grid_cells
-    if scene.render.method == "grid" and isinstance(cells, int) and cells > limit:
-        shape = "x".join(str(c) for c in estimate.get("grid_shape") or ())
-        raise _limit_error(
-            "render.grid.resolution",
-            f"render.grid.resolution = {scene.render.grid.resolution} gives a grid of "
-            f"{shape or cells} = {cells} cells, which",
-            limit,
-            "max_grid_cells",
-        )
-
-
-async def _admit(
-    request: Request, svc: Service, shed: bool = False, upload: SceneUpload | None = None
-) -> tuple[Scene, dict[str, Any]]:
-    """Every gate up to the queue; the scene and the renderer's cost estimate.
-
-    With ``shed``, a full queue is answered right after the body is read (never before: a
-    response to a body still being sent gets the connection reset under the client), so a
-    refused request costs no validation and no estimate. ``upload``: the body, when the
-    caller has read it already."""
-    if upload is None:
-        upload = await read_scene_upload(request, _body_limits(svc))
-    if shed:
-        try:
-            svc.pool.admit_or_raise()
-        except QueueFull as exc:
-            raise _queue_full_error(svc, exc) from None
-    scene = build_scene(upload, svc.settings.max_vertices)
-    check_cheap_limits(scene, svc)
-    estimate = await anyio.to_thread.run_sync(svc.pool.renderers[0].estimate, scene)
-    check_cost_limits(scene, estimate, svc)
-    return scene, estimate
-
-
 def output_channels(scene: Scene) -> list[str]:
     out = ["R", "G", "B", "A", "Z"]
     for ch in scene.render.channels:
@@ -330,17 +212,6 @@ def stats_headers(stats: dict[str, Any]) -> dict[str, str]:
         everything = json.dumps({k: str(v) for k, v in stats.items()}, separators=(",", ":"))
     headers["X-Isomarch-Stats"] = everything  # ensure_ascii (the default) keeps it latin-1 safe
     return headers
-
-
-def _queue_full_error(svc: Service, exc: QueueFull) -> ApiError:
-    return ApiError(
-        503,
-        "queue_full",
-        f"{exc.reason}; retry after {exc.retry_after_s} s",
-        limit=svc.pool.capacity,
-        setting="queue_size",
-        headers={"Retry-After": str(exc.retry_after_s)},
-    )
 
 
 # -- content negotiation (EXR or a PNG preview)
@@ -453,14 +324,14 @@ async def render_frame(request: Request, svc: ServiceDep) -> Response:
     media_type = negotiate_image(accept)
     # Accept and size are refused only once the body is read (a response to a body still
     # being sent gets the connection reset under the client); size is checked for EXR too
-    upload = await read_scene_upload(request, _body_limits(svc))
+    upload = await read_scene_upload(request, body_limits(svc))
     if media_type is None:
         raise not_acceptable(accept)
     size = preview_size(request)
-    scene, _ = await _admit(request, svc, shed=True, upload=upload)
+    scene, est = await admit(request, svc, shed=True, upload=upload)
 
     def work(renderer: RendererLike, cancel: Deadline) -> tuple[dict[str, Any], bytes, float]:
-        frame = renderer.render(scene, cancel=cancel)
+        frame = renderer.render(scene, cancel=cancel, field=est.field)
         t = time.perf_counter()
         if media_type == PNG_MEDIA_TYPE:
             data = png_preview(frame.channels, size)
@@ -471,7 +342,7 @@ async def render_frame(request: Request, svc: ServiceDep) -> Response:
     try:
         (stats, body, encode_s), job = await _unless_disconnected(
             request,
-            svc.pool.render(
+            svc.scheduler.render(
                 work, budget_s=settings.render_timeout_s, grace_s=settings.render_grace_s
             ),
         )
@@ -481,7 +352,7 @@ async def render_frame(request: Request, svc: ServiceDep) -> Response:
                  getattr(request.state, "request_id", "?"))
         return Response(status_code=499)  # nobody reads it; for the access log
     except QueueFull as exc:
-        raise _queue_full_error(svc, exc) from None
+        raise queue_full_error(svc, exc) from None
     except RenderTimedOut as exc:
         m.renders.labels("timeout").inc()
         how = "stopped" if exc.stopped else "abandoned (its last kernel is still running)"
@@ -555,11 +426,8 @@ async def _unless_disconnected(request: Request, work: Awaitable[T]) -> T:
     openapi_extra={"requestBody": SCENE_REQUEST_BODY},
 )
 async def check_render(request: Request, svc: ServiceDep) -> RenderCheck:
-    scene, est = await _admit(request, svc)
+    scene, est = await admit(request, svc)
     grid = scene.render.method == "grid"
-    shape = est.get("grid_shape")
-    mem = est.get("memory_bytes_estimate")
-    spec = est.get("kernel_spec")
     return RenderCheck(
         ok=True,
         method=scene.render.method,
@@ -567,10 +435,10 @@ async def check_render(request: Request, svc: ServiceDep) -> RenderCheck:
         height=scene.camera.height,
         pixels=scene.camera.width * scene.camera.height,
         vertices=len(scene.mesh.vertices),
-        cells=int(est["cells_dense"]) if grid and "cells_dense" in est else None,
-        grid_shape=[int(c) for c in shape] if grid and shape is not None else None,
-        memory_bytes_estimate=int(mem) if mem is not None else None,
-        kernel_spec=_jsonable(spec) if isinstance(spec, dict) else {"spec": _jsonable(spec)},
+        cells=est.cells_dense if grid else None,
+        grid_shape=list(est.grid_shape) if grid else None,
+        memory_bytes_estimate=est.memory_bytes,
+        kernel_spec=_jsonable(est.kernel_spec.as_dict()),
         channels=output_channels(scene),
         limits=Limits(**svc.settings.public_limits()),
     )

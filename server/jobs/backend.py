@@ -8,7 +8,8 @@ never touch the job store; they render with :func:`run_task` and the backend pas
 A report for an attempt the manager no longer expects (a worker presumed dead that comes back)
 is dropped there, so a frame is counted once whatever the workers do.
 
-Nothing here knows OpenCL: a worker's renderer is anything with ``render(scene, cancel)``.
+Nothing here knows OpenCL: a worker's renderer is anything with ``render(scene, cancel)``
+(render/scheduler.py's :class:`RendererLike`).
 """
 
 from __future__ import annotations
@@ -23,15 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-
-class FrameLike(Protocol):
-    stats: dict[str, Any]
-
-    def to_exr(self, *, job: str | None = None, frame: int | None = None) -> bytes: ...
-
-
-class RendererLike(Protocol):
-    def render(self, scene: Any, cancel: Callable[[], bool] | None = None) -> FrameLike: ...
+from ..render.scheduler import RendererLike
 
 
 @dataclass(frozen=True)

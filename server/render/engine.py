@@ -27,22 +27,20 @@ with a fixed step or with Lipschitz-safe ones.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
 from . import prep as P
 from .device import Device, RenderCancelled, list_devices
+from .estimate import FrameStats
 from .grid import GridState, Preparation, Prepared, prepared_key
-from .lattice import LADDER_STEPS, world_lattice
 from .scene import Camera, Scene
-from .spec import BRICK, MASK_WORDS, KernelSpec
+from .spec import KernelSpec
 from .trace import blank_channels, trace
 
 
@@ -52,7 +50,7 @@ class Frame:
 
     camera: Camera
     channels: dict[str, np.ndarray]
-    stats: dict[str, Any] = field(default_factory=dict)
+    stats: FrameStats = field(default_factory=dict)  # type: ignore[assignment]
 
     def to_exr(
         self, compression: str = "zip", *, job: str | None = None, frame: int | None = None
@@ -140,45 +138,25 @@ class Renderer:
             self.dev.forget_events()
             return ready.prep, ready.grid
 
-    def estimate(self, scene: Scene) -> dict[str, Any]:
-        """What rendering would cost, without running a kernel: kernel spec, grid shape, dense
-        cell count and an upper bound on device memory."""
-        spec = KernelSpec.for_scene(scene)
-        prep = P.prepare_field(scene)
-        out: dict[str, Any] = {
-            "kernel_spec": spec.as_dict(),
-            "empty": prep.empty,
-            "vertices": int(prep.pos.shape[0]),
-        }
-        if prep.empty:
-            out.update(
-                grid_shape=[0, 0, 0], cells_dense=0, corners_dense=0, memory_bytes_estimate=0
-            )
-            return out
-        prep, lat = world_lattice(prep, scene.render.grid.resolution, BRICK)
-        cells = lat.cells
-        nbricks = int(np.prod(lat.bricks))
-        mem = memory_bound(scene, spec, int(prep.pos.shape[0]))
-        out.update(
-            grid_shape=list(cells),
-            cells_dense=int(np.prod(cells)),
-            corners_dense=lat.dense_corners(),
-            cell_size=lat.cell,
-            bricks_dense=nbricks,
-            memory_bytes_estimate=int(mem),
-        )
-        return out
-
-    def render(self, scene: Scene, cancel: Callable[[], bool] | None = None) -> Frame:
+    def render(
+        self,
+        scene: Scene,
+        cancel: Callable[[], bool] | None = None,
+        *,
+        field: P.FieldPrep | None = None,
+    ) -> Frame:
         """Renders scene. ``cancel`` is polled between kernel launches; when it returns True
-        the render stops with :class:`RenderCancelled`."""
+        the render stops with :class:`RenderCancelled`. ``field``: the scene's host-prepared
+        field (:func:`estimate.estimate` made it), so stage 1 does not redo it."""
         with self._lock:
-            return self._render(scene, cancel)
+            return self._render(scene, cancel, field)
 
-    def _render(self, scene: Scene, cancel: Callable[[], bool] | None) -> Frame:
+    def _render(
+        self, scene: Scene, cancel: Callable[[], bool] | None, field: P.FieldPrep | None
+    ) -> Frame:
         t_start = time.perf_counter()
         self.dev.forget_events()  # those of a cancelled frame, or of prepare_grid
-        stats: dict[str, Any] = {"device": self.dev.name, "method": scene.render.method}
+        stats: FrameStats = {"device": self.dev.name, "method": scene.render.method}
         spec = KernelSpec.for_scene(scene)
         n_before = len(self.dev.programs)
         built = self.dev.programs.get(spec)
@@ -190,12 +168,12 @@ class Renderer:
         ready = self._prepared.get(key)
         stats["grid_cached"] = ready is not None
         if ready is None:
-            ready = Preparation(self.dev, scene, spec, built, cancel).run(stats)
+            ready = Preparation(self.dev, scene, spec, built, cancel).run(stats, field)
             self._keep(key, ready)
         else:
             self._prepared.move_to_end(key)
             stats.update(field_s=0.0, prep_s=0.0)
-        stats.update(ready.stats(scene))
+        stats.update(ready.stats(scene))  # type: ignore[typeddict-item]
         if ready.prep.empty:
             stats.update(render_s=0.0, total_s=time.perf_counter() - t_start)
             return Frame(cam, blank_channels(scene), stats)
@@ -221,24 +199,4 @@ class Renderer:
             self._prepared.popitem(last=False)
 
 
-def memory_bound(scene: Scene, spec: KernelSpec, vertices: int) -> int:
-    """An upper bound on the device memory one frame of ``scene`` holds at once, known before
-    any kernel runs. The lattice is sized on the box the device tightens, which may be more
-    cubic than the analytic one, so bricks are bounded per axis by what ``resolution`` cells on
-    the ladder (at most 2^(1/4) more) and the snapped origin (one more brick) can give; vertex
-    bin entries by both vertices x bins and the bins' entry budget (build_bins never exceeds
-    it, or uses one bin); every brick may be kept."""
-    res = scene.render.grid.resolution
-    per_axis = math.ceil((math.floor(res * 2.0 ** (1.0 / LADDER_STEPS)) + 1) / BRICK) + 1
-    bricks = per_axis**3
-    entries = min(vertices * bricks, max(P.MAX_BIN_ENTRIES, vertices))
-    # brick table, bin offsets, and twice the bins: the front's coarser levels have their own
-    mem = bricks * 4 + (bricks + 1) * 4 + 2 * entries * 24
-    if spec.method == "grid":
-        mem += bricks * ((BRICK + 1) ** 3 * 4 + 3 * MASK_WORDS * 4 + 1 + 16)
-    w, h = scene.camera.width, scene.camera.height
-    mem += w * h * 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance + spec.cost)
-    return int(mem)
-
-
-__all__ = ["Frame", "Renderer", "RenderCancelled", "list_devices", "memory_bound", "prepared_key"]
+__all__ = ["Frame", "Renderer", "RenderCancelled", "list_devices", "prepared_key"]

@@ -208,15 +208,16 @@ class Preparation:
             box_hi=hi - lo,
         )
 
-    def field_bound(self) -> P.FieldPrep:
+    def field_bound(self, analytic: P.FieldPrep | None = None) -> P.FieldPrep:
         """Stage 1: the local frame and the bound on the surface, tightened on the device.
 
         The analytic box bounds the supports, not the surface: an infinite falloff's cut
         support, or a threshold near the field's maximum whose surface is a small lens in a
         large support, leave most of it empty, and the grid's cells (sized from the box) would
         be too coarse for the surface. A second pass runs when the first shrank the box a lot,
-        since its coarse boxes were then large against what is left."""
-        prep = P.prepare_field(self.scene)
+        since its coarse boxes were then large against what is left. ``analytic``: the
+        host part (``prep.prepare_field`` of this scene), when the caller has it already."""
+        prep = analytic if analytic is not None else P.prepare_field(self.scene)
         for _ in range(TIGHTEN_PASSES):
             if prep.empty:
                 break
@@ -226,10 +227,11 @@ class Preparation:
                 break
         return prep
 
-    def run(self, stats: dict[str, Any]) -> Prepared:
-        """Stages 1-3, timed into ``stats`` (field_s, prep_s)."""
+    def run(self, stats: Any, analytic: P.FieldPrep | None = None) -> Prepared:
+        """Stages 1-3, timed into ``stats`` (field_s, prep_s; a FrameStats); ``analytic`` as
+        for :meth:`field_bound`."""
         t = time.perf_counter()
-        prep = self.field_bound()
+        prep = self.field_bound(analytic)
         if prep.empty:
             stats.update(field_s=time.perf_counter() - t, prep_s=0.0)
             return Prepared(prep, None, None, [], None, 0)

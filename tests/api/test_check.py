@@ -6,22 +6,22 @@ import json
 
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
-from isomarch.server.render.engine import Renderer
+from isomarch.server.render.estimate import estimate
 from isomarch.server.render.scene import Scene
 
 from .helpers import SCENE, obj_bytes, scene
 
 
-def test_check_reports_the_cost(client: TestClient, pocl: Renderer) -> None:
+def test_check_reports_the_cost(client: TestClient) -> None:
     doc = scene(**{"render.channels": ["N", "cost"]})
     r = client.post("/v1/render/check", json=doc)
     assert r.status_code == 200, r.text
     body = r.json()
-    est = pocl.estimate(Scene.model_validate(doc))
+    est = estimate(Scene.model_validate(doc))
     assert body["ok"] is True
-    assert body["cells"] == est["cells_dense"]
-    assert body["grid_shape"] == list(est["grid_shape"])
-    assert body["memory_bytes_estimate"] == est["memory_bytes_estimate"]
+    assert body["cells"] == est.cells_dense
+    assert body["grid_shape"] == list(est.grid_shape)
+    assert body["memory_bytes_estimate"] == est.memory_bytes
     assert body["kernel_spec"]["falloff"] == "soft"
     assert body["kernel_spec"]["noise"] is True
     assert body["pixels"] == 32 * 24 and body["vertices"] == 2

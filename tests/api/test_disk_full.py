@@ -30,17 +30,16 @@ DOC = {
 
 
 class Held:
-    """The real estimate; renders wait for their cancel, or raise what ``fail`` holds."""
+    """Renders wait for their cancel, or raise what ``fail`` holds."""
 
     def __init__(self, real: Renderer) -> None:
         self.real = real
         self.device = real.device
         self.fail: BaseException | None = None
 
-    def estimate(self, scene: Any) -> dict[str, Any]:
-        return self.real.estimate(scene)
-
-    def render(self, scene: Any, cancel: Callable[[], bool] | None = None) -> Any:
+    def render(
+        self, scene: Any, cancel: Callable[[], bool] | None = None, field: Any = None
+    ) -> Any:
         if self.fail is not None:
             raise self.fail
         while cancel is None or not cancel():

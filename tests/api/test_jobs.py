@@ -65,10 +65,9 @@ class Rigged:
         self.gate.set()
         self.waiting = 0
 
-    def estimate(self, scene: Any) -> dict[str, Any]:
-        return self.real.estimate(scene)
-
-    def render(self, scene: Any, cancel: Callable[[], bool] | None = None) -> Any:
+    def render(
+        self, scene: Any, cancel: Callable[[], bool] | None = None, field: Any = None
+    ) -> Any:
         x = round(scene.camera.position[0], 6)
         if x in self.fail_once:
             self.fail_once.discard(x)

@@ -41,10 +41,9 @@ class Held:
         self.real = real
         self.device = real.device
 
-    def estimate(self, scene: Any) -> dict[str, Any]:
-        return self.real.estimate(scene)
-
-    def render(self, scene: Any, cancel: Callable[[], bool] | None = None) -> Any:
+    def render(
+        self, scene: Any, cancel: Callable[[], bool] | None = None, field: Any = None
+    ) -> Any:
         while cancel is None or not cancel():
             time.sleep(0.01)
         raise RenderCancelled("held")

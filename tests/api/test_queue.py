@@ -52,13 +52,10 @@ class Gated:
         self.gate = threading.Event()
         self.entered = 0
 
-    def estimate(self, scene: Any) -> dict:
-        return self.real.estimate(scene)
-
-    def render(self, scene: Any, cancel: Any = None) -> Any:
+    def render(self, scene: Any, cancel: Any = None, field: Any = None) -> Any:
         self.entered += 1
         self.gate.wait(20)
-        return self.real.render(scene, cancel=cancel)
+        return self.real.render(scene, cancel=cancel, field=field)
 
 
 class SlowPolls:
@@ -68,10 +65,7 @@ class SlowPolls:
         self.real = real
         self.delay = delay
 
-    def estimate(self, scene: Any) -> dict:
-        return self.real.estimate(scene)
-
-    def render(self, scene: Any, cancel: Any = None) -> Any:
+    def render(self, scene: Any, cancel: Any = None, field: Any = None) -> Any:
         if scene.camera.width == 31 and cancel is not None:
             inner = cancel
 
@@ -79,7 +73,7 @@ class SlowPolls:
                 time.sleep(self.delay)
                 return inner()
 
-        return self.real.render(scene, cancel=cancel)
+        return self.real.render(scene, cancel=cancel, field=field)
 
 
 class Stubborn:
@@ -91,15 +85,12 @@ class Stubborn:
         self.entered = threading.Event()
         self.release = threading.Event()
 
-    def estimate(self, scene: Any) -> dict:
-        return self.real.estimate(scene)
-
-    def render(self, scene: Any, cancel: Any = None) -> Any:
+    def render(self, scene: Any, cancel: Any = None, field: Any = None) -> Any:
         if scene.camera.width == 31:
             self.entered.set()
             self.release.wait(30)  # bounded only so a broken test cannot hang forever
             return self.real.render(scene)
-        return self.real.render(scene, cancel=cancel)
+        return self.real.render(scene, cancel=cancel, field=field)
 
 
 async def test_a_full_queue_answers_503_with_retry_after(make_app, pocl: Renderer) -> None:

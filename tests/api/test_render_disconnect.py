@@ -36,10 +36,7 @@ class HeldRenderer:
         self.cancelled = threading.Event()
         self.release = threading.Event()
 
-    def estimate(self, scene: Any) -> dict[str, Any]:
-        return self.real.estimate(scene)
-
-    def render(self, scene: Any, cancel: Any = None) -> Any:
+    def render(self, scene: Any, cancel: Any = None, field: Any = None) -> Any:
         if self.hold:
             self.entered.set()
             while not self.release.wait(0.02):

@@ -7,6 +7,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from isomarch.server.api import admission
 from isomarch.server.render.engine import Renderer
 
 from .helpers import SCENE
@@ -72,10 +73,7 @@ class _Exploding:
     def __init__(self, real: Renderer) -> None:
         self.real = real
 
-    def estimate(self, scene: Any) -> dict:
-        return self.real.estimate(scene)
-
-    def render(self, scene: Any, cancel: Any = None) -> Any:
+    def render(self, scene: Any, cancel: Any = None, field: Any = None) -> Any:
         raise RuntimeError("clBuildProgram failed in /opt/secret/kernels/im_entry.cl line 3")
 
 
@@ -92,13 +90,12 @@ def test_a_failed_render_is_a_500_without_internals(make_app, pocl: Renderer) ->
         assert c.get("/v1/health").status_code == 200
 
 
-class _BrokenEstimate(_Exploding):
-    def estimate(self, scene: Any) -> dict:
+def test_any_unexpected_error_is_a_bare_500(make_app, pocl: Renderer, monkeypatch) -> None:
+    def broken_estimate(scene: Any) -> Any:
         raise KeyError("/home/someone/.cache/pyopencl")
 
-
-def test_any_unexpected_error_is_a_bare_500(make_app, pocl: Renderer) -> None:
-    with TestClient(make_app(renderers=[_BrokenEstimate(pocl)])) as c:
+    monkeypatch.setattr(admission, "estimate", broken_estimate)
+    with TestClient(make_app()) as c:
         r = c.post("/v1/render/check", json=SCENE)
         assert r.status_code == 500
         assert r.json() == {

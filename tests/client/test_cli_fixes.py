@@ -36,10 +36,9 @@ class Held:
         self.device = real.device
         self.hold: set[float] = set()
 
-    def estimate(self, scene: Any) -> dict[str, Any]:
-        return self.real.estimate(scene)
-
-    def render(self, scene: Any, cancel: Callable[[], bool] | None = None) -> Any:
+    def render(
+        self, scene: Any, cancel: Callable[[], bool] | None = None, field: Any = None
+    ) -> Any:
         while round(scene.camera.position[0], 6) in self.hold:
             if cancel is not None and cancel():
                 raise RenderCancelled("canceled while held")

@@ -306,8 +306,8 @@ def test_a_cancel_mid_render_stops_it_within_a_launch(pocl, monkeypatch):
     method polls the hook once per band of BAND_PIXELS // width rows, before that band's launch,
     with one band in flight: at poll k, k - 1 bands are launched and all but the last done."""
     import pyopencl as cl
-    from isomarch.server.render.trace import BAND_PIXELS
     from isomarch.server.render.spec import KernelSpec
+    from isomarch.server.render.trace import BAND_PIXELS
 
     doc = {**MINIMAL, "camera": {**MINIMAL["camera"], "width": 1280, "height": 960}}
     scene = make(doc, method="march", march={"steps": 200})

@@ -1,4 +1,4 @@
-"""Renderer.estimate's memory figure is an upper bound on what a frame holds on the device."""
+"""The estimate's memory figure is an upper bound on what a frame holds on the device."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import copy
 
 import numpy as np
 import pytest
+from isomarch.server.render.estimate import estimate
 from isomarch.server.render.scene import Scene
 from isomarch.server.render.spec import KernelSpec
 
@@ -52,7 +53,7 @@ CASES = {
 def test_the_estimate_bounds_the_device_memory_of_the_frame(pocl, name, method):
     doc = {**CASES[name], "render": {"method": method, "channels": ["N", "T"]}}
     scene = Scene.model_validate(doc)
-    estimate = pocl.estimate(scene)["memory_bytes_estimate"]
+    bound = estimate(scene).memory_bytes
     pocl._prepared.clear()
     frame = pocl.render(scene)
     (ready,) = pocl._prepared.values()
@@ -60,4 +61,4 @@ def test_the_estimate_bounds_the_device_memory_of_the_frame(pocl, name, method):
     w, h = scene.camera.width, scene.camera.height
     outputs = w * h * 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance)
     held = ready.nbytes + outputs
-    assert held <= estimate, (frame.stats.get("bricks_kept"), held, estimate)
+    assert held <= bound, (frame.stats.get("bricks_kept"), held, bound)
