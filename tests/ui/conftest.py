@@ -201,10 +201,17 @@ def driver(browser_paths: tuple[str, str]) -> Iterator[Any]:
 @pytest.fixture
 def wait(driver: Any) -> Callable[..., Any]:
     """``wait(condition, timeout=60, message=...)``: WebDriverWait on the test's driver."""
+    from selenium.common.exceptions import StaleElementReferenceException
     from selenium.webdriver.support.ui import WebDriverWait
 
     def _wait(cond: Callable[[Any], Any], timeout: float = 60, message: str = "") -> Any:
-        return WebDriverWait(driver, timeout, poll_frequency=0.1).until(cond, message)
+        # an element the page replaced between a find and its use is looked for again
+        return WebDriverWait(
+            driver,
+            timeout,
+            poll_frequency=0.1,
+            ignored_exceptions=[StaleElementReferenceException],
+        ).until(cond, message)
 
     return _wait
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import math
 import re
 import tempfile
 import time
@@ -27,7 +28,7 @@ from .test_job_page import long_job
 
 
 def orbit(n: int = 15) -> dict[str, Any]:
-    """Five metaballs with noise, the camera going half around them."""
+    """Five metaballs with noise, the camera going about half around them."""
     scene = copy.deepcopy(MINIMAL)
     scene["mesh"] = {
         "vertices": [
@@ -42,16 +43,18 @@ def orbit(n: int = 15) -> dict[str, Any]:
     }
     scene["camera"].update(width=240, height=180, fov_y_deg=36)
     scene["render"] = {"grid": {"resolution": 48}}
+    # the camera on a circle (the frames' own patches: a track moves along a line)
+    angles = [math.radians(-80 + 160 * k / (n - 1)) for k in range(n)]
     return {
         "name": "orbit",
         "scene": scene,
-        "animate": {
-            "count": n,
-            "tracks": [
-                {"path": "/camera/position", "from": [-3.2, 1.2, 2.4], "to": [3.2, 1.2, 2.4]},
-                {"path": "/field/noise/offset", "from": [0, 0, 0], "to": [0, 0, 1.5]},
-            ],
-        },
+        "frames": [
+            {
+                "camera": {"position": [3.6 * math.sin(a), 1.1, 3.6 * math.cos(a)]},
+                "field": {"noise": {"offset": [0, 0, 1.5 * k / (n - 1)]}},
+            }
+            for k, a in enumerate(angles)
+        ],
     }
 
 

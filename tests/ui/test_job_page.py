@@ -107,11 +107,13 @@ def open_job(driver: Any, wait: Callable[..., Any], job_id: str) -> None:
     """Click the job in the list once the list shows it."""
     from selenium.webdriver.common.by import By
 
-    item = wait(
-        lambda d: d.find_elements(By.CSS_SELECTOR, f'li.job[data-job-id="{job_id}"]'),
-        message=f"job {job_id} never showed in the list",
-    )[0]
-    item.click()
+    def click(d: Any) -> bool:
+        items = d.find_elements(By.CSS_SELECTOR, f'li.job[data-job-id="{job_id}"]')
+        if items:
+            items[0].click()
+        return bool(items)
+
+    wait(click, message=f"job {job_id} never showed in the list")
     wait(lambda d: by_id(d, "job-id").text == job_id, message="the job did not open")
 
 

@@ -20,9 +20,11 @@ const state = {
   job: null,            // the selected job resource
   follow: null,         // AbortController of the selected job's event stream
   lastEvent: new Map(), // job id -> last event id seen (resume after a retry)
+  tiles: [],            // frame -> its tile in the grid (selected job)
   thumbs: new Map(),    // frame -> object URL of its thumbnail (selected job)
   thumbQueue: [],
   thumbsLoading: 0,
+  streaming: null,      // the AbortController of the event stream that is open, if one is
 };
 
 // -- HTTP
@@ -60,6 +62,7 @@ function banner(text, kind = "error") {
 }
 
 function setConn(s) {
+  if (s === "ok" && state.streaming) s = "live";  // green with a halo while a stream is open
   $("conn").dataset.state = s;
   if (s === "ok" && $("banner").dataset.kind !== "info") banner("");
 }
@@ -138,22 +141,28 @@ function failed(e) {
 }
 
 function renderList() {
+  // one <li> per job, kept from one refresh to the next (focus, hover and clicks survive)
   const ul = $("jobs");
+  const old = new Map([...ul.children].map((li) => [li.dataset.jobId, li]));
   const items = state.jobs.map((j) => {
-    const done = j.counts.done;
+    let li = old.get(j.id);
+    if (!li) {
+      li = el("li", { class: "job", "data-job-id": j.id, tabIndex: 0 });
+      li.addEventListener("click", () => { location.hash = `#/jobs/${j.id}`; });
+      li.addEventListener("keydown", (ev) => { if (ev.key === "Enter") li.click(); });
+    }
     const bar = el("div", { class: "bar" });
     bar.style.width = pct(j.progress);
-    const li = el("li", { class: "job", "data-job-id": j.id, "data-state": j.state, tabIndex: 0 },
+    const left = j.state === "running" && j.eta_s != null ? ` · ${duration(j.eta_s)} left` : "";
+    li.dataset.state = j.state;
+    li.classList.toggle("selected", j.id === state.selected);
+    li.replaceChildren(
       el("div", { class: "job-line" },
         el("span", { class: "job-name" }, j.name || "untitled"), pill(j.state)),
       el("div", { class: "job-line sub" },
         el("code", {}, j.id.slice(0, 8)),
-        el("span", {}, `${done}/${j.frame_count} frames` +
-          (j.state === "running" && j.eta_s != null ? ` · ${duration(j.eta_s)} left` : ""))),
+        el("span", {}, `${j.counts.done}/${j.frame_count} frames${left}`)),
       el("div", { class: "progress" }, bar));
-    if (j.id === state.selected) li.classList.add("selected");
-    li.addEventListener("click", () => { location.hash = `#/jobs/${j.id}`; });
-    li.addEventListener("keydown", (ev) => { if (ev.key === "Enter") li.click(); });
     return li;
   });
   ul.replaceChildren(...items);
@@ -165,7 +174,19 @@ function clearThumbs() {
   for (const url of state.thumbs.values()) URL.revokeObjectURL(url);
   state.thumbs.clear();
   state.thumbQueue = [];
+  state.tiles = [];
+  visible.disconnect();
 }
+
+// A thumbnail is asked for only once its tile is on screen (or nearly): a job of thousands of
+// frames costs the requests of the tiles one looks at, not one per frame.
+const visible = new IntersectionObserver((entries) => {
+  for (const e of entries) {
+    const t = e.target;
+    t.dataset.visible = e.isIntersecting ? "1" : "";
+    if (e.isIntersecting) wantThumb(Number(t.dataset.frame));
+  }
+}, { rootMargin: "300px 0px" });
 
 async function select(id, force = false) {
   if (state.selected === id && !force) return;
@@ -186,9 +207,10 @@ async function select(id, force = false) {
 }
 
 let refreshTimer = null;
-function refreshSoon() {  // at most one GET of the job per 250 ms, however many events come
+function refreshSoon() {  // one GET of the job per 250 ms at most (1.5 s for a big job)
   if (refreshTimer) return;
-  refreshTimer = setTimeout(() => { refreshTimer = null; refreshJob(); }, 250);
+  const big = state.job && state.job.frame_count > 1000;
+  refreshTimer = setTimeout(() => { refreshTimer = null; refreshJob(); }, big ? 1500 : 250);
 }
 
 async function refreshJob() {
@@ -236,9 +258,11 @@ function renderJob() {
 }
 
 function renderGrid(j) {
-  const grid = $("grid");
-  if (grid.children.length !== j.frames.length) {
-    grid.replaceChildren(...j.frames.map((f) => tile(f.frame)));
+  if (state.tiles.length !== j.frames.length) {
+    visible.disconnect();
+    state.tiles = j.frames.map((f) => tile(f.frame));
+    $("grid").replaceChildren(...state.tiles);
+    for (const t of state.tiles) visible.observe(t);
   }
   for (const f of j.frames) updateTile(f.frame, f.state, f);
 }
@@ -253,7 +277,7 @@ function tile(k) {
 }
 
 function updateTile(k, s, f = null) {
-  const t = $("grid").querySelector(`.tile[data-frame="${k}"]`);
+  const t = state.tiles[k];
   if (!t) return;
   if (t.dataset.state === "done" && s !== "done" && state.thumbs.has(k)) {
     URL.revokeObjectURL(state.thumbs.get(k));  // rendered again (a retry): a new picture
@@ -268,16 +292,21 @@ function updateTile(k, s, f = null) {
       : s === "failed" ? "failed" : f.attempts > 1 ? `try ${f.attempts}` : "";
     t.title = f.error || "";
   }
-  if (s === "done" && !state.thumbs.has(k) && !state.thumbQueue.includes(k)) {
-    state.thumbQueue.push(k);
-    pumpThumbs();
-  }
+  if (s === "done") wantThumb(k);
+}
+
+function wantThumb(k) {
+  const t = state.tiles[k];
+  if (!t || t.dataset.state !== "done" || !t.dataset.visible) return;
+  if (state.thumbs.has(k) || state.thumbQueue.includes(k)) return;
+  state.thumbQueue.push(k);
+  pumpThumbs();
 }
 
 function thumbSize() {
   // the tiles' width in device pixels, rounded up to a multiple of 64 (one size, and so one
   // ETag, for every tile of a grid): a thumbnail shown about 1:1
-  const tile = $("grid").querySelector(".thumb");
+  const tile = state.tiles.length ? state.tiles[0].querySelector(".thumb") : null;
   const css = tile ? tile.clientWidth : 200;
   const px = Math.ceil((css * (window.devicePixelRatio || 1)) / 64) * 64;
   return Math.max(64, Math.min(1024, px));
@@ -286,6 +315,7 @@ function thumbSize() {
 function pumpThumbs() {
   while (state.thumbsLoading < THUMBS_AT_ONCE && state.thumbQueue.length) {
     const k = state.thumbQueue.shift();
+    if (!state.tiles[k]?.dataset.visible) continue;  // scrolled away meanwhile
     state.thumbsLoading++;
     loadThumb(state.selected, k).finally(() => { state.thumbsLoading--; pumpThumbs(); });
   }
@@ -299,7 +329,7 @@ async function loadThumb(id, k) {
     const url = URL.createObjectURL(await res.blob());
     if (state.selected !== id || state.thumbs.has(k)) { URL.revokeObjectURL(url); return; }
     state.thumbs.set(k, url);
-    const t = $("grid").querySelector(`.tile[data-frame="${k}"] .thumb`);
+    const t = state.tiles[k].querySelector(".thumb");
     const img = el("img", { alt: `frame ${k}`, decoding: "async" });
     img.addEventListener("load", () => {
       // a frame much smaller than its tile is shown with square pixels rather than blurred
@@ -336,14 +366,19 @@ async function follow(id) {
         { headers: h, signal: ctl.signal, cache: "no-store" });
       if (res.status === 401) { needToken(); return; }
       if (!res.ok) return;  // deleted
+      state.streaming = ctl;
       setConn("live");
       pause = 500;
-      await readEvents(res.body, (evId, type, data) => {
-        if (evId) state.lastEvent.set(id, Number(evId));
-        let ev = {};
-        try { ev = JSON.parse(data); } catch { /* a comment or an empty event */ }
-        if (state.selected === id) onEvent(evId, type, ev);
-      });
+      try {
+        await readEvents(res.body, (evId, type, data) => {
+          if (evId) state.lastEvent.set(id, Number(evId));
+          let ev = {};
+          try { ev = JSON.parse(data); } catch { /* a comment or an empty event */ }
+          if (state.selected === id) onEvent(evId, type, ev);
+        });
+      } finally {
+        if (state.streaming === ctl) state.streaming = null;
+      }
     } catch (e) {
       if (ctl.signal.aborted) return;
     }
