@@ -224,6 +224,7 @@ paths:
                   format: binary
                   description: OBJ ('v x y z' lines), PLY (ascii or binary), NPY or NPZ file (told apart
                     by content, never by file name)
+              additionalProperties: false
             encoding:
               scene:
                 contentType: application/json
@@ -312,6 +313,7 @@ paths:
               type: object
               required:
               - scene
+              additionalProperties: false
             encoding:
               scene:
                 contentType: application/json
@@ -383,15 +385,13 @@ paths:
         in: header
         required: false
         schema:
-          anyOf:
-          - type: string
-            minLength: 1
-            maxLength: 200
-            pattern: ^[\x21-\x7e]+$
-          - type: 'null'
           description: 'a client-chosen key (printable ASCII, at most 200 characters): a resubmission
             with the same key and document gets the same job (200), never a second one'
           title: Idempotency-Key
+          type: string
+          minLength: 1
+          maxLength: 200
+          pattern: ^[\x21-\x7e]+$
         description: 'a client-chosen key (printable ASCII, at most 200 characters): a resubmission with
           the same key and document gets the same job (200), never a second one'
       responses:
@@ -551,11 +551,9 @@ paths:
         in: query
         required: false
         schema:
-          anyOf:
-          - $ref: '#/components/schemas/JobState'
-          - type: 'null'
           description: only jobs in this state
           title: State
+          $ref: '#/components/schemas/JobState'
         description: only jobs in this state
       - name: limit
         in: query
@@ -758,10 +756,8 @@ paths:
         in: header
         required: false
         schema:
-          anyOf:
-          - type: string
-          - type: 'null'
           title: If-None-Match
+          type: string
       - name: size
         in: query
         required: false
@@ -920,6 +916,9 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Error'
+      description: 'Served only to a request whose Accept header allows multipart/mixed (with q > 0, e.g.
+        ''Accept: multipart/mixed''); any other Accept, or none, is answered 406 not_acceptable, field
+        ''Accept''. Each frame alone is at the job''s frames[].href (image/x-exr).'
   /v1/jobs/{job_id}/events:
     get:
       tags:
@@ -943,13 +942,11 @@ paths:
         in: header
         required: false
         schema:
-          anyOf:
-          - type: integer
-            maximum: 4611686018427387904
-            minimum: 0
-          - type: 'null'
           description: resume after this event (what an EventSource sends on reconnect)
           title: Last-Event-Id
+          type: integer
+          maximum: 4611686018427387904
+          minimum: 0
         description: resume after this event (what an EventSource sends on reconnect)
       responses:
         '200':
@@ -1275,26 +1272,44 @@ components:
       type: object
     Camera:
       additionalProperties: false
-      description: Pinhole camera of FIELD.md section 5.
+      description: 'Pinhole camera of FIELD.md section 5.
+
+
+        Rules across fields (422 validation_error, field ''camera''): look_at != position; up is not zero
+        and not parallel to the view direction look_at - position; far > near.'
       properties:
         position:
           maxItems: 3
           minItems: 3
           prefixItems:
           - type: number
+            minimum: -100000000.0
+            maximum: 100000000.0
           - type: number
+            minimum: -100000000.0
+            maximum: 100000000.0
           - type: number
+            minimum: -100000000.0
+            maximum: 100000000.0
           title: Position
           type: array
+          description: The eye, world units; each |coordinate| <= 1e+08.
         look_at:
           maxItems: 3
           minItems: 3
           prefixItems:
           - type: number
+            minimum: -100000000.0
+            maximum: 100000000.0
           - type: number
+            minimum: -100000000.0
+            maximum: 100000000.0
           - type: number
+            minimum: -100000000.0
+            maximum: 100000000.0
           title: Look At
           type: array
+          description: The point looked at; must differ from position. Each |coordinate| <= 1e+08.
         up:
           default:
           - 0.0
@@ -1308,6 +1323,7 @@ components:
           - type: number
           title: Up
           type: array
+          description: Not zero, and not parallel to look_at - position.
         fov_y_deg:
           description: vertical field of view in degrees, 0.001 <= fov_y_deg < 180
           exclusiveMaximum: 180
@@ -1336,6 +1352,7 @@ components:
           - type: 'null'
           default: null
           title: Far
+          description: Greater than near, when given.
       required:
       - position
       - look_at
@@ -1760,7 +1777,11 @@ components:
 
         a frame; a frame that replaces the vertices costs the mesh. Only the patches are stored,
 
-        each frame''s scene is built when it is rendered.'
+        each frame''s scene is built when it is rendered.
+
+
+        A job has ''frames'' (at least one patch), ''animate'', or both; with both, ''frames'' has animate.count
+        patches (422 validation_error otherwise).'
       properties:
         name:
           default: job
@@ -1787,6 +1808,7 @@ components:
               type: object
             maxItems: 100000
             type: array
+            minItems: 1
           - type: 'null'
           default: null
           description: one JSON merge patch (RFC 7396) of the scene per frame; {} renders it as is (at
@@ -1801,6 +1823,17 @@ components:
       - scene
       title: JobDocument
       type: object
+      anyOf:
+      - required:
+        - frames
+        properties:
+          frames:
+            type: array
+      - required:
+        - animate
+        properties:
+          animate:
+            type: object
     JobFrame:
       properties:
         frame:
@@ -2105,7 +2138,11 @@ components:
       type: object
     Mesh:
       additionalProperties: false
-      description: 'The base mesh: vertices with a support radius and a strength each (or one for all).'
+      description: 'The base mesh: vertices with a support radius and a strength each (or one for all).
+
+
+        Each vertex coordinate |x| <= 1e+08; a radius or strength list has one value per vertex (422 validation_error,
+        field ''mesh'', otherwise).'
       properties:
         vertices:
           description: vertex positions, world units
@@ -2114,8 +2151,14 @@ components:
             minItems: 3
             prefixItems:
             - type: number
+              minimum: -100000000.0
+              maximum: 100000000.0
             - type: number
+              minimum: -100000000.0
+              maximum: 100000000.0
             - type: number
+              minimum: -100000000.0
+              maximum: 100000000.0
             type: array
           minItems: 1
           title: Vertices
@@ -2412,24 +2455,42 @@ components:
     Track:
       additionalProperties: false
       description: 'One animated value: ``path`` moves linearly from ``from`` (first frame) to ``to``
-        (last).'
+        (last).
+
+
+        ''from'' and ''to'' have the same shape (two numbers, or arrays of the same lengths), and the
+        scene member at ''path'' takes that shape (422 validation_error otherwise, naming the frame).'
       properties:
         path:
-          description: JSON pointer into the scene, e.g. /camera/position
+          description: 'JSON pointer into the scene, e.g. /camera/position
+
+
+            A JSON pointer (RFC 6901) to a member: not ''/'', at most 16 tokens.'
           title: Path
           type: string
+          pattern: ^(/[^/]+|(/[^/]*){2,16})$
         from:
+          $ref: '#/components/schemas/TrackValue'
           description: value at the first frame
-          title: From
         to:
+          $ref: '#/components/schemas/TrackValue'
           description: value at the last frame
-          title: To
       required:
       - path
       - from
       - to
       title: Track
       type: object
+    TrackValue:
+      title: TrackValue
+      description: 'A track''s end: a finite number, or an array of track ends (a vector, a list of vectors).'
+      anyOf:
+      - type: number
+        minimum: -1.7976931348623157e+308
+        maximum: 1.7976931348623157e+308
+      - type: array
+        items:
+          $ref: '#/components/schemas/TrackValue'
   securitySchemes:
     bearerAuth:
       type: http

@@ -110,3 +110,126 @@ def test_every_error_response_uses_the_error_schema(spec_plain: dict[str, Any]) 
             if code.startswith(("4", "5")):
                 schema = resp["content"]["application/json"]["schema"]
                 assert schema == {"$ref": "#/components/schemas/Error"}, (name, code)
+
+
+# -- the rules of the models' validators, as openapi.py writes them into the spec
+def _spec_accepts(spec: dict[str, Any], name: str, instance: Any) -> bool:
+    from jsonschema import Draft202012Validator
+
+    root = {"$ref": f"#/components/schemas/{name}", "components": spec["components"]}
+    return Draft202012Validator(root).is_valid(instance)
+
+
+def _model_accepts(model: Any, instance: Any) -> bool:
+    from pydantic import ValidationError
+
+    try:
+        model.model_validate(instance)
+    except ValidationError:
+        return False
+    return True
+
+
+_SCENE = {
+    "mesh": {"vertices": [[0, 0, 0]], "radius": 1},
+    "field": {"falloff": "soft", "threshold": 0.3},
+    "camera": {"position": [0, 0, 4], "look_at": [0, 0, 0], "fov_y_deg": 40, "width": 8,
+               "height": 6},
+}
+
+
+def _track(**changes: Any) -> dict[str, Any]:
+    return {"path": "/camera/position", "from": [0, 0, 4], "to": [1, 0, 4], **changes}
+
+
+def _job(**fields: Any) -> dict[str, Any]:
+    return {"scene": _SCENE, **fields}
+
+
+def _camera(**changes: Any) -> dict[str, Any]:
+    return {**_SCENE["camera"], **changes}
+
+
+#: (schema, instance): the spec and the model agree on each (accepted or refused)
+AGREEING: list[tuple[str, Any]] = [
+    ("JobDocument", _job()),
+    ("JobDocument", _job(frames=None)),
+    ("JobDocument", _job(frames=None, animate=None)),
+    ("JobDocument", _job(frames=[])),
+    ("JobDocument", _job(frames=[{}])),
+    ("JobDocument", _job(animate={"count": 2})),
+    ("JobDocument", _job(frames=None, animate={"count": 2})),
+    ("JobDocument", _job(frames=[{}], animate=None)),
+    ("Track", _track()),
+    ("Track", _track(path="")),
+    ("Track", _track(path="/")),
+    ("Track", _track(path="camera/position")),
+    ("Track", _track(path="//")),
+    ("Track", _track(path="/a/")),
+    ("Track", _track(path="/a" * 16)),
+    ("Track", _track(path="/a" * 17)),
+    ("Track", _track(**{"from": 1, "to": 2.5})),
+    ("Track", _track(**{"from": [[0, 1], [2, 3]], "to": [[1, 1], [2, 2]]})),
+    ("Track", _track(**{"from": None, "to": None})),
+    ("Track", _track(**{"from": {}, "to": {}})),
+    ("Track", _track(**{"from": "a", "to": "b"})),
+    ("Track", _track(**{"from": True, "to": False})),
+    ("Track", _track(**{"from": [1, "a"], "to": [1, "b"]})),
+    ("Track", _track(**{"from": 10**400, "to": 1})),
+    ("Track", _track(**{"from": -(10**309), "to": 1})),
+    ("Camera", _camera()),
+    ("Camera", _camera(position=[0, 0, 1e8])),
+    ("Camera", _camera(position=[0, 0, 1.5e8])),
+    ("Camera", _camera(look_at=[-2e8, 0, 0])),
+    ("Mesh", {"vertices": [[1e8, 0, 0]], "radius": 1}),
+    ("Mesh", {"vertices": [[0, -1.1e8, 0]], "radius": 1}),
+]
+
+#: (schema, instance, words): rules JSON Schema cannot state (across fields): the spec accepts
+#: the instance, the model refuses it, and the schema's description says the rule
+DESCRIBED: list[tuple[str, Any, str]] = [
+    ("Camera", _camera(look_at=[0, 0, 4]), "look_at != position"),
+    ("Camera", _camera(up=[0, 0, 1]), "not parallel to the view direction"),
+    ("Camera", _camera(up=[0, 0, 0]), "up is not zero"),
+    ("Camera", _camera(near=2, far=1), "far > near"),
+    ("Track", _track(to=[1, 0]), "the same shape"),
+    ("JobDocument", _job(frames=[{}], animate={"count": 2}), "animate.count patches"),
+    ("Mesh", {"vertices": [[0, 0, 0]], "radius": [1, 2]}, "one value per vertex"),
+]
+
+
+def _model(name: str) -> Any:
+    from isomarch.server.jobs import model
+    from isomarch.server.render import scene
+
+    return getattr(model, name, None) or getattr(scene, name)
+
+
+@pytest.mark.parametrize(("name", "instance"), AGREEING)
+def test_the_spec_states_the_model_validators(name: str, instance: Any) -> None:
+    """openapi.py writes the validators' rules into the spec (anyOf required, a pattern,
+    bounds): on each example the spec accepts what the model accepts, and only that."""
+    assert _spec_accepts(_SPEC, name, instance) == _model_accepts(_model(name), instance)
+
+
+@pytest.mark.parametrize(("name", "instance", "words"), DESCRIBED)
+def test_the_spec_describes_the_rules_it_cannot_state(
+    name: str, instance: Any, words: str
+) -> None:
+    assert _spec_accepts(_SPEC, name, instance) and not _model_accepts(_model(name), instance)
+    assert words in _SPEC["components"]["schemas"][name]["description"]
+
+
+def test_the_frames_stream_says_it_needs_its_accept() -> None:
+    op = _SPEC["paths"]["/v1/jobs/{job_id}/frames"]["get"]
+    assert "Accept" in op["description"] and "406" in op["description"]
+    assert list(op["responses"]["200"]["content"]) == ["multipart/mixed"]
+    assert "multipart/mixed" in op["responses"]["406"]["description"]
+
+
+def test_no_header_or_query_parameter_promises_null() -> None:
+    """On the wire a parameter is absent or text: 'null' is no value the server takes."""
+    for name, op in _operations(_SPEC).items():
+        for p in op.get("parameters", []):
+            options = p["schema"].get("anyOf", [])
+            assert {"type": "null"} not in options, (name, p["name"])
