@@ -3,7 +3,8 @@
 ``{"name", "priority", "scene": SCENE, "frames": [PATCH, ...], "animate": {...}}``. Frame ``k``
 (0-based, its index in the expanded list) renders ``merge_patch(SCENE, patch_k)``. ``animate`` is
 the generator pipeline tools asked for: ``count`` frames whose values move linearly along
-``tracks`` (a JSON pointer into the scene, a ``from`` and a ``to`` value of the same shape).
+``tracks`` (a JSON pointer to a member of the scene model, a ``from`` and a ``to`` value of
+the same shape; a pointer to no such member is refused at the track).
 With both, ``frames`` must have ``count`` entries and each is merged after its track values,
 so a hand-written patch wins over the generator.
 
@@ -71,6 +72,32 @@ def _pointer_parts(pointer: str) -> list[str]:
     if not pointer.startswith("/") or pointer == "/":
         raise ValueError("must be a JSON pointer to a member, such as '/camera/position'")
     return [p.replace("~1", "/").replace("~0", "~") for p in pointer[1:].split("/")]
+
+
+def _member_problem(parts: list[str]) -> str | None:
+    """Why the pointer ``parts`` names no member of the scene model (None: it names one).
+
+    A track's patch sets the member whole, so a pointer must end at a field of one of the
+    scene's objects (``/camera/position``, ``/field/noise/offset``), not inside a value."""
+    model: Any = Scene
+    for i, part in enumerate(parts):
+        fields = model.model_fields
+        info = fields.get(part)
+        if info is None:
+            where = "/" + "/".join(parts[:i]) if i else "the scene"
+            return f"{where} has no member {part!r} (its members: {', '.join(fields)})"
+        if i == len(parts) - 1:
+            return None
+        options = typing.get_args(info.annotation) or (info.annotation,)
+        nested = [t for t in options if isinstance(t, type) and issubclass(t, BaseModel)]
+        if not nested:
+            member = "/" + "/".join(parts[: i + 1])
+            return (
+                f"{member} is a value, not an object: a track sets a whole member, such as "
+                f"{member} itself"
+            )
+        model = nested[0]
+    return None
 
 
 def _integer_field(parts: list[str]) -> bool:
@@ -147,7 +174,8 @@ class Track(_Model):
     @field_validator("path")
     @classmethod
     def _pointer(cls, path: str) -> str:
-        depth = len(_pointer_parts(path))
+        parts = _pointer_parts(path)
+        depth = len(parts)
         if depth > MAX_POINTER_DEPTH:
             raise PydanticCustomError(
                 "pointer_too_deep",
@@ -155,6 +183,10 @@ class Track(_Model):
                 "{max_length})",
                 {"depth": depth, "max_length": MAX_POINTER_DEPTH},
             )
+        problem = _member_problem(parts)
+        if problem is not None:
+            # said here, at the track, rather than at the first frame the patch breaks
+            raise PydanticCustomError("unknown_member", "{problem}", {"problem": problem})
         return path
 
     @field_validator("from_", "to")
