@@ -75,8 +75,15 @@ def _http() -> httpx.Client:
     return httpx.Client(base_url=ctx.server, headers=headers, timeout=ctx.timeout)
 
 
+#: field errors of a 422 listed one per line (the rest are counted)
+SHOWN_ERRORS = 20
+
+
 def _error_text(r: httpx.Response) -> str:
-    """The service's Error body as one line: message, then the field and limit it names."""
+    """The service's Error body: its message, then the field and limit it names, on one line;
+    then, when the body lists more than one field error, each one's field and message on a
+    line of its own (up to :data:`SHOWN_ERRORS`), so that the typo the headline's "(and N
+    more)" stands for is shown too."""
     try:
         body = r.json()
     except ValueError:
@@ -85,7 +92,18 @@ def _error_text(r: httpx.Response) -> str:
         return f"HTTP {r.status_code}: {json.dumps(body)[:300]}"
     out = f"HTTP {r.status_code} {body.get('code', '')}: {body['message']}"
     extra = [f"{k}={body[k]}" for k in ("field", "limit", "setting") if body.get(k) is not None]
-    return out + (f" ({', '.join(extra)})" if extra else "")
+    out += f" ({', '.join(extra)})" if extra else ""
+    errors = [e for e in body.get("errors") or [] if isinstance(e, dict)]
+    if len(errors) > 1:
+        lines = []
+        for e in errors[:SHOWN_ERRORS]:
+            where = f"{e['field']}: " if e.get("field") else ""
+            bound = f" (limit {e['limit']})" if e.get("limit") is not None else ""
+            lines.append(f"  {where}{e.get('message', '')}{bound}")
+        if len(errors) > SHOWN_ERRORS:
+            lines.append(f"  ... and {len(errors) - SHOWN_ERRORS} more")
+        out += f"\n{len(errors)} errors:\n" + "\n".join(lines)
+    return out
 
 
 def _call(method: str, path: str, **kw: Any) -> httpx.Response:

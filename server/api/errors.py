@@ -111,7 +111,11 @@ def validation_api_error(exc: ValidationError, prefix: str | None = None) -> Api
         errors[0] if errors else FieldError(field=None, message="invalid", type="invalid")
     )
     where = f"{first.field}: " if first.field else ""
-    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    # the others by name, so that the typo the headline is not about is seen even by a client
+    # that shows only the message (errors[] has each one's message)
+    others = [e.field or "(the document)" for e in errors if e is not first]
+    named = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
+    more = f" (and {len(others)} more: {named})" if others else ""
     return ApiError(
         422,
         "validation_error",
