@@ -1,13 +1,22 @@
 """Schemathesis against openapi.yaml and the real app (real renderer on PoCL).
 
-A bounded run: few examples per operation, and the API tests' small limits, so that every scene
-the fuzzer gets accepted renders in milliseconds. It must find no 5xx (a 504 for a render over
-its budget is documented, so it is allowed) and no response that the spec does not describe.
+Two runs, both with the API tests' small limits, so that every scene the fuzzer gets accepted
+renders in milliseconds:
+
+- ``test_api_matches_its_contract`` (``make test``): few examples per operation and the checks
+  of the responses themselves. It must find no 5xx (a 504 for a render over its budget is
+  documented, so it is allowed) and no response that the spec does not describe.
+- ``test_api_under_every_check`` (``make test-slow``, issue 13): at least 100 examples per
+  operation and every check schemathesis has (its default set: also valid data accepted,
+  invalid data refused, a wrong method, a missing header, auth that is not ignored). No 5xx at
+  all; see its docstring for the one answer read against the Error body.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import pytest
@@ -16,16 +25,18 @@ from hypothesis import HealthCheck, settings
 from isomarch.server.app import create_app
 from isomarch.server.render.engine import Renderer
 from schemathesis.checks import not_a_server_error
+from schemathesis.openapi.checks import RejectedPositiveData
 from schemathesis.python import asgi
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
     negative_data_rejection,
+    positive_data_acceptance,
     response_headers_conformance,
     response_schema_conformance,
     status_code_conformance,
 )
 
-from tests.api.helpers import api_settings
+from tests.api.helpers import SCENE, api_settings, served_in_thread
 
 from .conftest import SPEC_PATH
 
@@ -74,3 +85,168 @@ def test_api_matches_its_contract(case: schemathesis.Case, session: Any) -> None
     if response.status_code == 504:
         return
     case.validate_response(response, checks=CHECKS)
+
+
+#: examples per operation of the slow run (issue 13: at least 100)
+SLOW_EXAMPLES = 100
+
+_RENDER_OPS = ("POST /v1/render", "POST /v1/render/check")
+#: phrases of the validators' rules across fields, each in openapi.yaml's descriptions
+#: (test_openapi.py checks that the spec says them)
+_ACROSS_FIELDS = (
+    "look_at must differ from camera.position",
+    "up must be a non-zero vector",
+    "up must not be parallel to the view direction",
+    "far must be greater than camera.near",
+    "values but the mesh has",
+    "must have the same shape",
+    "patches but animate.count is",
+)
+
+
+@dataclass(frozen=True)
+class BeyondTheSchema:
+    """A 422 (or 413) of schema-valid data that is no violation: a rule no JSON Schema can
+    state, which openapi.yaml says in words."""
+
+    name: str
+    why: str
+    matches: Callable[[str, int, dict[str, Any]], bool]
+
+
+def _body(response: Any) -> dict[str, Any]:
+    try:
+        body = response.json()
+    except ValueError:
+        return {}
+    return body if isinstance(body, dict) else {}
+
+
+BEYOND_THE_SCHEMA = (
+    BeyondTheSchema(
+        "service limits",
+        "the limits are settings of the running service (GET /v1/health lists them; this app "
+        "has small ones), and the cost limits (grid cells, device memory) depend on the whole "
+        "scene: 413 payload_too_large or 422 limit_exceeded, naming the limit",
+        lambda op, status, body: (status, body.get("code"))
+        in ((413, "payload_too_large"), (422, "limit_exceeded")),
+    ),
+    BeyondTheSchema(
+        "mesh file content",
+        "the mesh part of a multipart render is a file (format: binary): whether its bytes "
+        "are a mesh of its format is not a schema's to say",
+        lambda op, status, body: op in _RENDER_OPS
+        and status == 422
+        and body.get("field") == "mesh"
+        and not body.get("errors"),
+    ),
+    BeyondTheSchema(
+        "rules across fields",
+        "a camera's look_at != position, up not parallel to the view, far > near; per-vertex "
+        "lists as long as the vertices; a track's ends of one shape; frames as many as "
+        "animate.count (each said in its schema's description)",
+        lambda op, status, body: status == 422
+        and body.get("code") == "validation_error"
+        and any(p in str(body.get("message")) for p in _ACROSS_FIELDS),
+    ),
+    BeyondTheSchema(
+        "a job frame's merged scene",
+        "a job's scene may be partial and each frame is a JSON merge patch of it (RFC 7396): "
+        "the frame's scene is known only once merged, and is validated then (its error names "
+        "the frame, frames.N)",
+        lambda op, status, body: op == "POST /v1/jobs"
+        and status == 422
+        and body.get("code") == "validation_error"
+        and str(body.get("field") or "").startswith("frames."),
+    ),
+)
+
+#: Violations found and not fixed yet: each excused here is counted and has a strict xfail test
+#: below that turns into a failure once it is fixed (then its entry goes)
+KNOWN_VIOLATIONS = (
+    BeyondTheSchema(
+        "integral numbers for integers",
+        "JSON Schema's integer is any number with a zero fraction (32.0 is one), but the "
+        "routes validate in pydantic's strict mode, which takes only 32 for an int: "
+        "test_an_integral_number_is_an_integer",
+        lambda op, status, body: status == 422
+        and body.get("code") == "validation_error"
+        and bool(body.get("errors"))
+        and all(e.get("type") == "int_type" for e in body["errors"]),
+    ),
+)
+
+#: what the slow run saw: examples per operation, and the excused rejections per rule
+SEEN: Counter[str] = Counter()
+EXCUSED: Counter[str] = Counter()
+
+
+def valid_data_is_accepted(ctx: Any, response: Any, case: schemathesis.Case) -> bool | None:
+    """schemathesis's positive_data_acceptance, but for the rules of BEYOND_THE_SCHEMA."""
+    try:
+        return positive_data_acceptance(ctx, response, case)
+    except RejectedPositiveData:
+        op, body = case.operation.label, _body(response)
+        for rule in (*BEYOND_THE_SCHEMA, *KNOWN_VIOLATIONS):
+            if rule.matches(op, response.status_code, body):
+                EXCUSED[rule.name] += 1
+                return None
+        raise
+
+
+@pytest.fixture(scope="module")
+def served(pocl: Renderer) -> Iterator[str]:
+    """The app on a real port (uvicorn in a thread): the checks that send requests of their
+    own (without the token, with another method) reach it over HTTP like the cases do."""
+    app = create_app(api_settings(render_timeout_s=20.0, token=TOKEN), renderers=[pocl])
+    with served_in_thread(app) as base_url:
+        yield base_url
+    print(f"\nschemathesis: {sum(SEEN.values())} cases over {len(SEEN)} operations")
+    for label, n in sorted(SEEN.items()):
+        print(f"  {n:6d}  {label}")
+    for rule in BEYOND_THE_SCHEMA:
+        print(f"  excused, {rule.name}: {EXCUSED[rule.name]}")
+    for rule in KNOWN_VIOLATIONS:
+        print(f"  KNOWN VIOLATION, {rule.name}: {EXCUSED[rule.name]}")
+
+
+@pytest.mark.slow
+@schema.parametrize()
+@settings(
+    max_examples=SLOW_EXAMPLES,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=list(HealthCheck),
+    database=None,
+)
+def test_api_under_every_check(case: schemathesis.Case, served: str) -> None:
+    """Every check schemathesis runs by default (validate_response with no list of checks:
+    no 5xx, status codes, content types, headers and bodies as the spec says, invalid data
+    refused, valid data accepted, a missing header or a wrong method refused, auth not
+    ignored), on SLOW_EXAMPLES examples per operation plus its coverage phase. Valid data
+    refused is no violation only for a rule of BEYOND_THE_SCHEMA, each counted."""
+    SEEN[case.operation.label] += 1
+    case.call_and_validate(
+        base_url=served,
+        timeout=60,
+        excluded_checks=[positive_data_acceptance],
+        additional_checks=[valid_data_is_accepted],
+    )
+
+
+@pytest.mark.xfail(strict=True, reason="KNOWN_VIOLATIONS: strict validation refuses 32.0")
+@pytest.mark.parametrize(
+    ("path", "doc"),
+    [
+        ("/v1/render/check", {**SCENE, "camera": {**SCENE["camera"], "width": 32.0}}),
+        ("/v1/jobs", {"scene": SCENE, "frames": [{}], "priority": 1.0}),
+    ],
+    ids=["render-camera-width", "job-priority"],
+)
+def test_an_integral_number_is_an_integer(session: Any, path: str, doc: dict[str, Any]) -> None:
+    """openapi.yaml says integer, and JSON Schema's integer takes 32.0 (schemathesis sends
+    such numbers as valid data); the service must too."""
+    r = session.post(
+        f"http://localhost{path}", json=doc, headers={"Authorization": f"Bearer {TOKEN}"}
+    )
+    assert r.status_code in (200, 201), r.text
