@@ -6,7 +6,8 @@ STAMP  := $(VENV)/.installed
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: profile openapi run test test-slow test-all bench bench-jobs bench-cache report report-smoke mutants lint clean venv
+.PHONY: profile openapi run test test-slow test-all test-browser bench bench-jobs bench-cache \
+        bench-interactive report report-smoke mutants lint clean venv
 
 venv: $(STAMP)
 
@@ -19,7 +20,10 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(VENV)/bin/isomarch-server serve --host $(HOST) --port $(PORT)
 
+# the layers (import-linter contracts in pyproject.toml), the types, then the tests
 test: $(STAMP)
+	$(VENV)/bin/lint-imports --no-cache
+	$(VENV)/bin/mypy
 	$(PY) -m pytest -m "not slow and not gpu" -q
 
 test-slow: $(STAMP)
@@ -30,6 +34,13 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/bench_grid.py
+
+# an interactive render's wait behind a 100-frame job, against the job's frame time (issue 10)
+bench-interactive: $(STAMP)
+	$(PY) bench/bench_interactive.py
+
+test-browser: $(STAMP)
+	$(PY) -m pytest -m browser -q
 
 # a 100-frame job through the embedded queue, 1 and 2 workers, against a plain loop (issue 5)
 bench-jobs: $(STAMP)

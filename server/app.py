@@ -11,6 +11,7 @@ Tests may hand in renderers they already hold, so that one OpenCL context serves
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import AsyncIterator, Callable, Sequence
 from contextlib import asynccontextmanager
@@ -129,10 +130,11 @@ def create_app(
         scheduler.start()
         if settings.warmup:
             scene = Scene.model_validate(WARMUP_SCENE)
+            def warm(renderer: RendererLike) -> bytes:
+                return renderer.render(scene).to_exr()
+
             for i in range(len(scheduler.renderers)):
-                await anyio.to_thread.run_sync(
-                    lambda i=i: scheduler.run(lambda r: r.render(scene).to_exr(), device=i)
-                )
+                await anyio.to_thread.run_sync(functools.partial(scheduler.run, warm, device=i))
             log.info("warm-up render done on %d renderer(s)", len(scheduler.renderers))
         service.stream_limiter = anyio.CapacityLimiter(STREAM_WAITERS)
         await anyio.to_thread.run_sync(manager.start)

@@ -25,7 +25,15 @@ from pathlib import Path
 from typing import Any
 
 from ..render.scheduler import Scheduler
-from .backend import FrameReport, FrameTask, RendererLike, Report, TaskCancelled, run_task
+from .backend import (
+    FrameReport,
+    FrameTask,
+    RendererLike,
+    Report,
+    ReportKind,
+    TaskCancelled,
+    run_task,
+)
 
 log = logging.getLogger("isomarch.jobs")
 
@@ -84,11 +92,10 @@ class LocalBackend:
             if task.key in self._running:
                 return  # the same attempt twice: it runs once
         # a second submit of a queued key is refused by the scheduler: it runs once
-        self.scheduler.submit(
-            self._prefix + task.key,
-            lambda renderer, device, task=task: self._work(renderer, device, task),
-            task.priority,
-        )
+        def work(renderer: RendererLike, device: int) -> None:
+            self._work(renderer, device, task)
+
+        self.scheduler.submit(self._prefix + task.key, work, task.priority)
 
     def revoke(self, task_key: str) -> bool:
         if self.scheduler.revoke(self._prefix + task_key):
@@ -144,7 +151,7 @@ class LocalBackend:
         def cancel() -> bool:
             return revoked.is_set() or self._shutdown.is_set()
 
-        def report(kind: str, **kw: Any) -> None:
+        def report(kind: ReportKind, **kw: Any) -> None:
             self._send(FrameReport(task.job_id, task.frame, task.attempt, kind, worker, **kw))
 
         try:

@@ -846,7 +846,7 @@ def render_frame(task_json: str, lease_s: float = 15.0, queue: str = DEFAULT_QUE
     failure. A Redis that goes away meanwhile is no error: the frame renders on, and each
     report is tried again (:func:`persist`) until Redis is back. Returns the final report's
     kind."""
-    from ..render.engine import RenderCancelled
+    from ..render.scheduler import RenderCancelled
 
     ctx = _worker
     if ctx is None:

@@ -11,10 +11,9 @@ import pyopencl as cl
 import pyopencl.cltypes as clt
 
 from .program import BuiltProgram, ProgramCache
+from .scheduler import RenderCancelled
 
-
-class RenderCancelled(Exception):
-    """Raised between launches when a render's cancel hook returned True."""
+__all__ = ["Device", "RenderCancelled", "choose_device", "f4", "i4", "list_devices"]
 
 
 def list_devices() -> list[dict[str, str | bool]]:

@@ -172,10 +172,11 @@ class Renderer:
             self._keep(key, ready)
         else:
             self._prepared.move_to_end(key)
-            stats.update(field_s=0.0, prep_s=0.0)
+            stats["field_s"] = stats["prep_s"] = 0.0
         stats.update(ready.stats(scene))  # type: ignore[typeddict-item]
         if ready.prep.empty:
-            stats.update(render_s=0.0, total_s=time.perf_counter() - t_start)
+            stats["render_s"] = 0.0
+            stats["total_s"] = time.perf_counter() - t_start
             return Frame(cam, blank_channels(scene), stats)
 
         t = time.perf_counter()

@@ -246,7 +246,7 @@ class Preparation:
             grid = self.front(fargs, prep, lat, bins)
             self.dev.finish()
         stats["prep_s"] = time.perf_counter() - t
-        nbytes = bins.start.nbytes + bins.vtx.nbytes + bins.vsq.nbytes
+        nbytes = bins.nbytes
         if grid is not None:
             k = int(grid.kept.shape[0])
             nbytes += k * ((BRICK + 1) ** 3 * 4 + 3 * MASK_WORDS * 4) + grid.table.nbytes

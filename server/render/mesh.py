@@ -184,7 +184,9 @@ def _load_mesh(data: bytes, ft: str, max_vertices: int | None) -> Points:
     try:
         # OBJ: maintain_order keeps vertices no face references (faces are ignored, FIELD.md),
         # skip_materials never follows an mtllib reference
-        extra = {"maintain_order": True, "skip_materials": True} if ft == "obj" else {}
+        extra: dict[str, Any] = (
+            {"maintain_order": True, "skip_materials": True} if ft == "obj" else {}
+        )
         loaded = trimesh.load(io.BytesIO(data), file_type=ft, process=False, **extra)
     except Exception as exc:  # trimesh raises many types for malformed input
         raise MeshError(f"could not parse the {kind} file: {type(exc).__name__}") from None
@@ -332,9 +334,10 @@ def _load_npz(data: bytes, max_vertices: int | None) -> Points:
     names = _by_lower(members)
     found: dict[str, tuple[np.ndarray, str]] = {}
     for what, wanted in (("radius", RADIUS_NAMES), ("strength", STRENGTH_NAMES)):
-        key = _pick(names, wanted)
-        if key is None:
+        picked = _pick(names, wanted)
+        if picked is None:
             continue
+        key = picked
         where = f"the NPZ array {key!r}"
         ashape, _ = header(key)
         if ashape not in ((n,), (n, 1)):

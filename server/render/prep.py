@@ -245,7 +245,9 @@ class Bins:
     def entries(self) -> int:
         return int(self.vtx.shape[0])
 
+    @property
     def nbytes(self) -> int:
+        """Host (and device) bytes of the three arrays."""
         return self.start.nbytes + self.vtx.nbytes + self.vsq.nbytes
 
 

@@ -33,7 +33,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -43,8 +43,13 @@ T = TypeVar("T")
 
 
 class FrameLike(Protocol):
-    channels: dict[str, Any]
-    stats: dict[str, Any]
+    """What a render returns: engine.py's Frame, or a test's stand-in."""
+
+    @property
+    def channels(self) -> Mapping[str, Any]: ...
+
+    @property
+    def stats(self) -> Mapping[str, Any]: ...
 
     def to_exr(self, *, job: str | None = None, frame: int | None = None) -> bytes: ...
 
@@ -57,6 +62,10 @@ class RendererLike(Protocol):
     def render(
         self, scene: Any, cancel: Callable[[], bool] | None = None, *, field: Any = None
     ) -> FrameLike: ...
+
+
+class RenderCancelled(Exception):
+    """Raised by a renderer between kernel launches once its cancel hook returned True."""
 
 
 class QueueFull(Exception):

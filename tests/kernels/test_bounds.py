@@ -260,7 +260,7 @@ def term_scales(prep: P.FieldPrep, scene: Scene, boxes: np.ndarray) -> tuple[np.
 
 
 @pytest.mark.parametrize("name", list(SCENES))
-def test_box_bounds_and_classify_hold_every_sample(pocl, name):
+def test_box_bounds_and_classify_hold_every_sample(renderer, name):
     scene = SCENES[name]()
     T = scene.field.threshold
     prep = P.prepare_field(scene)
@@ -269,7 +269,7 @@ def test_box_bounds_and_classify_hold_every_sample(pocl, name):
     bins = P.build_bins(prep, lat)
     rng = np.random.default_rng(zlib.crc32(name.encode()))
     boxes = random_boxes(rng, prep, bins, BOXES)
-    bounds, cls = run_bounds(pocl, scene, prep, bins, boxes)
+    bounds, cls = run_bounds(renderer, scene, prep, bins, boxes)
     pts = box_samples(rng, prep, boxes)
     n, m, _ = pts.shape
     world = pts.reshape(-1, 3) + prep.origin
@@ -305,7 +305,7 @@ def test_box_bounds_and_classify_hold_every_sample(pocl, name):
     assert np.all(np.isfinite(bounds))
 
 
-def single_vertex_bounds(pocl, falloff: str, threshold: float, box: np.ndarray):
+def single_vertex_bounds(renderer, falloff: str, threshold: float, box: np.ndarray):
     """Kernel bounds and verdict of one box around one vertex (R = 1, s = 1) at world (0.3, -0.2,
     0.1), and the local frame's origin."""
     scene = make_scene(falloff, [[0.3, -0.2, 0.1]], [1.0], [1.0], threshold=threshold)
@@ -314,7 +314,7 @@ def single_vertex_bounds(pocl, falloff: str, threshold: float, box: np.ndarray):
     bins = P.build_bins(prep, lat, k=16)  # one bin
     assert bins.dims == (1, 1, 1)
     local = (box - prep.origin).astype(np.float32)
-    bounds, cls = run_bounds(pocl, scene, prep, bins, local[None])
+    bounds, cls = run_bounds(renderer, scene, prep, bins, local[None])
     return scene, prep, local, bounds[0], int(cls[0])
 
 
@@ -324,32 +324,32 @@ NEAR = 5e-5
 
 
 @pytest.mark.parametrize("falloff", FALLOFFS)
-def test_a_peak_just_above_threshold_is_not_closed(pocl, falloff):
+def test_a_peak_just_above_threshold_is_not_closed(renderer, falloff):
     """The box's bound is exact at the vertex it holds (k at q = 0): with F(v) = T (1 + 5e-5) the
     box must stay open (2), however close the peak is to T (the slack widens, never narrows)."""
     v = np.array([0.3, -0.2, 0.1])
     peak = float(falloff_kernel(falloff, np.zeros(1), 4.0)[0])
     T = peak / (1.0 + NEAR)
     box = np.stack([v - [0.1, 0.2, 0.05], v + [0.25, 0.1, 0.15]])
-    scene, prep, local, bounds, cls = single_vertex_bounds(pocl, falloff, T, box)
+    scene, prep, local, bounds, cls = single_vertex_bounds(renderer, falloff, T, box)
     assert field_value(v[None], scene)[0] > T * (1 + 0.9 * NEAR)
     assert cls == 2, (cls, bounds.tolist(), T)
 
 
 @pytest.mark.parametrize("falloff", FALLOFFS)
-def test_a_minimum_just_below_threshold_is_not_interior(pocl, falloff):
+def test_a_minimum_just_below_threshold_is_not_interior(renderer, falloff):
     """A box centred on the vertex has its minimum at its corners, where the bound's far-point
     term is exact: with F(corner) = T (1 - 5e-5) the box is not interior (1) but 2."""
     v = np.array([0.3, -0.2, 0.1])
     h = 0.3
     box = np.stack([v - h, v + h])
-    scene0, prep, local, _, _ = single_vertex_bounds(pocl, falloff, 0.01, box)
+    scene0, prep, local, _, _ = single_vertex_bounds(renderer, falloff, 0.01, box)
     # q at the far corner of the float32 box the kernel sees, from the float32 vertex
     vl = prep.pos[0].astype(np.float32).astype(np.float64)
     far = np.maximum(np.abs(vl - local[0]), np.abs(vl - local[1]))
     fmin = float(falloff_kernel(falloff, np.array([far @ far]), 4.0)[0])
     T = fmin / (1.0 - NEAR)
-    scene, prep, local, bounds, cls = single_vertex_bounds(pocl, falloff, T, box)
+    scene, prep, local, bounds, cls = single_vertex_bounds(renderer, falloff, T, box)
     corner = prep.origin + np.where(vl - local[0] > local[1] - vl, local[0], local[1])
     seen = as_the_kernel_sees_it(scene, prep)
     assert field_value(corner[None].astype(np.float64), seen)[0] < T * (1 - 0.9 * NEAR)
@@ -389,13 +389,13 @@ SCAN = 64
 
 
 @pytest.mark.parametrize("name", list(TIGHT_SCENES))
-def test_tightened_box_holds_every_point_above_threshold(pocl, name):
+def test_tightened_box_holds_every_point_above_threshold(renderer, name):
     """Preparation.field_bound shrinks the analytic box to the coarse boxes whose bound reaches T:
     over a dense scan of the analytic box, every sample with F > T lies in the tightened one."""
     scene = TIGHT_SCENES[name]()
     T = scene.field.threshold
     prep0 = P.prepare_field(scene)
-    tight = pocl.preparation(scene).field_bound()
+    tight = renderer.preparation(scene).field_bound()
     assert not prep0.empty and not tight.empty
     g = [np.linspace(0.0, hi, SCAN) for hi in prep0.box_hi]
     local = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)

@@ -45,9 +45,9 @@ MAXN = 64
 
 
 @pytest.fixture(scope="module")
-def dda(pocl):
-    prg = cl.Program(pocl.ctx, SRC).build(options=[f"-I{kernel_dir()}"])
-    return pocl, cl.Kernel(prg, "t_dda")
+def dda(renderer):
+    prg = cl.Program(renderer.ctx, SRC).build(options=[f"-I{kernel_dir()}"])
+    return renderer, cl.Kernel(prg, "t_dda")
 
 
 def run_dda(dda, o: np.ndarray, d: np.ndarray) -> list[tuple[list[tuple[int, int, int]], list]]:

@@ -100,7 +100,7 @@ def eval_kernel(renderer, scene: Scene, world_pts: np.ndarray):
 
 @pytest.mark.parametrize("falloff", ["linear", "soft", "wyvill", "blinn", "inverse_square"])
 @pytest.mark.parametrize("noise", [False, True])
-def test_field_and_gradient_match_reference(pocl, falloff, noise):
+def test_field_and_gradient_match_reference(renderer, falloff, noise):
     scene = scene_doc(falloff, noise)
     rng = np.random.default_rng(7)
     pos, _, _ = scene.mesh.arrays()
@@ -108,7 +108,7 @@ def test_field_and_gradient_match_reference(pocl, falloff, noise):
     if falloff == "inverse_square":  # keep away from the singular centres
         dmin = np.min(np.linalg.norm(world[:, None] - pos[None], axis=2), axis=1)
         world = world[dmin > 0.1]
-    out, plain, exact, prep = eval_kernel(pocl, scene, world)
+    out, plain, exact, prep = eval_kernel(renderer, scene, world)
     ref = field_value(exact, scene)
     gref = field_gradient(exact, scene)
     inside_box = np.all((exact - prep.origin >= 0) & (exact - prep.origin <= prep.box_hi), axis=1)
@@ -123,9 +123,9 @@ def test_field_and_gradient_match_reference(pocl, falloff, noise):
     assert np.all(err[big] <= 2e-3 * gscale[big] + 1e-5 * gscale.max())
 
 
-def test_perlin_matches_reference(pocl):
+def test_perlin_matches_reference(renderer):
     scene = scene_doc("soft", True)
-    prg = build(pocl, KernelSpec.for_scene(scene))
+    prg = build(renderer, KernelSpec.for_scene(scene))
     rng = np.random.default_rng(3)
     c = np.concatenate(
         [
@@ -137,9 +137,10 @@ def test_perlin_matches_reference(pocl):
     pts = np.zeros((c.shape[0], 4), np.float32)
     pts[:, :3] = c
     out = np.empty_like(pts)
-    ob = pocl.dev.out(out.nbytes)
-    prg.t_perlin(pocl.queue, (c.shape[0],), None, pocl.dev.buf(pts), np.int32(c.shape[0]), ob)
-    cl.enqueue_copy(pocl.queue, out, ob)
+    ob = renderer.dev.out(out.nbytes)
+    n = c.shape[0]
+    prg.t_perlin(renderer.queue, (n,), None, renderer.dev.buf(pts), np.int32(n), ob)
+    cl.enqueue_copy(renderer.queue, out, ob)
     exact = pts[:, :3].astype(np.float64)
     val, grad = npnoise.perlin_gradient(exact)
     assert not np.any(np.isnan(out[:, 3])), "im_perlin and im_perlin_grad disagree"
@@ -148,7 +149,7 @@ def test_perlin_matches_reference(pocl):
     np.testing.assert_allclose(npnoise.perlin(exact), val, atol=1e-12)
 
 
-def test_noise_far_from_origin_keeps_precision(pocl):
+def test_noise_far_from_origin_keeps_precision(renderer):
     """Noise at |x| ~ 1e7 is evaluated from the host's float64 lattice offsets, so the kernel
     agrees with float64 to float32 rounding of the local coordinates, not of 1e7."""
     far = scene_doc("soft", True, offset=(1.0e7, -3.0e6, 2.5e6))
@@ -157,6 +158,6 @@ def test_noise_far_from_origin_keeps_precision(pocl):
     for scene in (near, far):
         pos, _, _ = scene.mesh.arrays()
         world = pos.mean(0) + rng.uniform(-0.8, 0.8, (2000, 3))
-        out, _, exact, _ = eval_kernel(pocl, scene, world)
+        out, _, exact, _ = eval_kernel(renderer, scene, world)
         ref = field_value(exact, scene)
         np.testing.assert_allclose(out[:, 3], ref, atol=5e-5 * np.abs(ref).max())

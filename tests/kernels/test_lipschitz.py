@@ -66,15 +66,15 @@ def _scene(falloff: str, noise: bool, offset: float) -> Scene:
 
 
 @pytest.mark.parametrize("case", list(CASES))
-def test_lipschitz_bound_holds_on_dense_samples(pocl, case):
+def test_lipschitz_bound_holds_on_dense_samples(renderer, case):
     falloff, noise, offset = CASES[case]
     scene = _scene(falloff, noise, offset)
     spec = replace(KernelSpec.for_scene(scene), method="segment")  # compiles im_segment.cl
     prep = P.prepare_field(scene)
     lat = P.make_lattice(prep.box_hi, 32, BRICK)
     bins = P.build_bins(prep, lat)
-    fargs = field_args(pocl.dev, scene, spec, prep, bins)
-    prg = cl.Program(pocl.ctx, SRC).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
+    fargs = field_args(renderer.dev, scene, spec, prep, bins)
+    prg = cl.Program(renderer.ctx, SRC).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
     rng = np.random.default_rng(9)
     n = 400
     o = np.zeros((n, 4), np.float32)
@@ -87,13 +87,14 @@ def test_lipschitz_bound_holds_on_dense_samples(pocl, case):
     seg[:, 1] = rng.uniform(0.01, 0.4, n) * float(np.max(prep.box_hi))
     out = np.empty(n, np.float32)
     binsel = np.empty(n, np.int32)
-    seg_buf = cl.Buffer(pocl.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
+    seg_buf = cl.Buffer(renderer.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
                         hostbuf=seg)
-    ob, bb = pocl.dev.out(out.nbytes), pocl.dev.out(binsel.nbytes)
+    ob, bb = renderer.dev.out(out.nbytes), renderer.dev.out(binsel.nbytes)
     kern = cl.Kernel(prg, "t_lip")
-    kern(pocl.queue, (n,), None, *fargs, pocl.dev.buf(o), pocl.dev.buf(d), seg_buf, ob, bb)
-    cl.enqueue_copy(pocl.queue, out, ob)
-    cl.enqueue_copy(pocl.queue, seg, seg_buf)
+    buf = renderer.dev.buf
+    kern(renderer.queue, (n,), None, *fargs, buf(o), buf(d), seg_buf, ob, bb)
+    cl.enqueue_copy(renderer.queue, out, ob)
+    cl.enqueue_copy(renderer.queue, seg, seg_buf)
     checked = 0
     worst = 0.0
     for k in range(n):

@@ -51,23 +51,24 @@ __kernel void t_refine(IM_FIELD_ARGS, const float4 o, const float4 d, __global c
 
 
 @pytest.fixture(scope="module")
-def program(pocl):
+def program(renderer):
     spec = KernelSpec(falloff=Falloff.soft, noise=False, method="grid")
-    prg = cl.Program(pocl.ctx, SRC).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
-    return pocl, {name: cl.Kernel(prg, name) for name in ("t_cubic", "t_first_root", "t_refine")}
+    prg = cl.Program(renderer.ctx, SRC).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
+    names = ("t_cubic", "t_first_root", "t_refine")
+    return renderer, {name: cl.Kernel(prg, name) for name in names}
 
 
 def _f4(v) -> np.ndarray:
     return clt.make_float4(float(v[0]), float(v[1]), float(v[2]), 0.0)
 
 
-def _run(pocl, kern, n, *args):
-    kern(pocl.queue, (n,), None, *args)
-    pocl.queue.finish()
+def _run(renderer, kern, n, *args):
+    kern(renderer.queue, (n,), None, *args)
+    renderer.queue.finish()
 
 
 def test_cell_cubic_is_the_trilinear_interpolant_along_the_segment(program):
-    pocl, prg = program
+    renderer, prg = program
     rng = np.random.default_rng(1)
     n = 4000
     corners = rng.uniform(-1, 1, (n, 8)).astype(np.float32)
@@ -80,11 +81,11 @@ def test_cell_cubic_is_the_trilinear_interpolant_along_the_segment(program):
     ua[:, :3][face] = ub[:, :3][face] = rng.integers(0, 2, face.sum())
     cub = np.empty((n, 5), np.float32)
     tri = np.empty((n, 5), np.float32)
-    bufs = [pocl.dev.buf(corners.ravel()), pocl.dev.buf(ua), pocl.dev.buf(ub)]
-    ob, tb = pocl.dev.out(cub.nbytes), pocl.dev.out(tri.nbytes)
-    _run(pocl, prg["t_cubic"], n, *bufs, ob, tb)
-    cl.enqueue_copy(pocl.queue, cub, ob)
-    cl.enqueue_copy(pocl.queue, tri, tb)
+    bufs = [renderer.dev.buf(corners.ravel()), renderer.dev.buf(ua), renderer.dev.buf(ub)]
+    ob, tb = renderer.dev.out(cub.nbytes), renderer.dev.out(tri.nbytes)
+    _run(renderer, prg["t_cubic"], n, *bufs, ob, tb)
+    cl.enqueue_copy(renderer.queue, cub, ob)
+    cl.enqueue_copy(renderer.queue, tri, tb)
     # float64 trilinear interpolation at the same points
     x = np.linspace(0, 1, 5)
     u = ua[:, None, :3].astype(np.float64) + x[None, :, None] * (ub - ua)[:, None, :3]
@@ -106,7 +107,7 @@ def test_cell_cubic_is_the_trilinear_interpolant_along_the_segment(program):
 def test_first_root_is_the_smallest_real_root_in_the_cell(program):
     """Cubics with 0-3 roots in [0, 1], including two roots between end values of one sign
     (a dip across T inside a cell whose corners along the ray agree)."""
-    pocl, prg = program
+    renderer, prg = program
     rng = np.random.default_rng(2)
     n = 6000
     roots = rng.uniform(-0.5, 1.5, (n, 3))
@@ -123,10 +124,10 @@ def test_first_root_is_the_smallest_real_root_in_the_cell(program):
     inside = (f0 > 0).astype(np.int32)
     out = np.empty(n, np.float32)
     after = np.empty(n, np.float32)
-    ob, ab = pocl.dev.out(out.nbytes), pocl.dev.out(after.nbytes)
-    _run(pocl, prg["t_first_root"], n, pocl.dev.buf(poly), pocl.dev.buf(inside), ob, ab)
-    cl.enqueue_copy(pocl.queue, out, ob)
-    cl.enqueue_copy(pocl.queue, after, ab)
+    ob, ab = renderer.dev.out(out.nbytes), renderer.dev.out(after.nbytes)
+    _run(renderer, prg["t_first_root"], n, renderer.dev.buf(poly), renderer.dev.buf(inside), ob, ab)
+    cl.enqueue_copy(renderer.queue, out, ob)
+    cl.enqueue_copy(renderer.queue, after, ab)
     checked = 0
     for k in range(n):
         p = poly[k].astype(np.float64)
@@ -172,21 +173,21 @@ def test_refinement_finds_the_true_root_up_to_cells_away(program, offset_cells):
     """The true-field search is sized in cells, not from the ray's segment in the cell: an
     interpolant root several cells from F's root (a ray that clipped a cell's corner, a coarse
     grid) is moved to F's root, never declared spurious."""
-    pocl, prg = program
+    renderer, prg = program
     scene = sphere_scene()
     prep = P.prepare_field(scene)
     lat = P.make_lattice(prep.box_hi, 40, BRICK)
     bins = P.build_bins(prep, lat)
-    fargs = field_args(pocl.dev, scene, KernelSpec.for_scene(scene), prep, bins)
+    fargs = field_args(renderer.dev, scene, KernelSpec.for_scene(scene), prep, bins)
     o = np.array([0.0, 0.0, 5.0]) - prep.origin
     d = np.array([0.0, 0.0, -1.0])
     t_true = 5.0 - np.sqrt(0.5)
     t = np.array([t_true + offset_cells * lat.cell], np.float32)
     out = np.empty(1, np.float32)
-    ob = pocl.dev.out(4)
-    _run(pocl, prg["t_refine"], 1, *fargs, _f4(o), _f4(d), pocl.dev.buf(t), np.int32(0),
+    ob = renderer.dev.out(4)
+    _run(renderer, prg["t_refine"], 1, *fargs, _f4(o), _f4(d), renderer.dev.buf(t), np.int32(0),
          np.float32(lat.cell), ob)
-    cl.enqueue_copy(pocl.queue, out, ob)
+    cl.enqueue_copy(renderer.queue, out, ob)
     # 8 safeguarded regula falsi steps from a bracket up to 2 cells long: within 1/500 of a
     # cell (measured: 1.5e-3 cells, 2e-5 of the scene size, from 3.5 cells away)
     assert abs(out[0] - t_true) < 2e-3 * lat.cell, (out[0], t_true)

@@ -44,9 +44,9 @@ def test_spec_from_scene():
     assert not KernelSpec.for_scene(flat).noise
 
 
-def test_unused_noise_and_channels_are_absent(pocl):
-    bare = pocl.programs.get(KernelSpec(falloff=Falloff.soft, noise=False, method="grid"))
-    full = pocl.programs.get(
+def test_unused_noise_and_channels_are_absent(renderer):
+    bare = renderer.programs.get(KernelSpec(falloff=Falloff.soft, noise=False, method="grid"))
+    full = renderer.programs.get(
         KernelSpec(
             falloff=Falloff.soft,
             noise=True,
@@ -64,17 +64,17 @@ def test_unused_noise_and_channels_are_absent(pocl):
         assert name in full_args
 
 
-def test_methods_compile_only_their_kernels(pocl):
-    march = pocl.programs.get(KernelSpec(falloff=Falloff.blinn, noise=False, method="march"))
+def test_methods_compile_only_their_kernels(renderer):
+    march = renderer.programs.get(KernelSpec(falloff=Falloff.blinn, noise=False, method="march"))
     names = march.program.get_info(cl.program_info.KERNEL_NAMES).split(";")
     assert "im_render_march" in names and "im_render_grid" not in names
     assert "im_eval_corners" not in names
 
 
-def test_programs_are_built_once(pocl):
+def test_programs_are_built_once(renderer):
     spec = KernelSpec(falloff=Falloff.wyvill, noise=False, method="grid")
-    a = pocl.programs.get(spec)
-    b = pocl.programs.get(spec)
+    a = renderer.programs.get(spec)
+    b = renderer.programs.get(spec)
     assert a is b
     assert a.kernels["im_render_grid"] is b.kernels["im_render_grid"]
 

@@ -35,14 +35,14 @@ def _cloud(falloff: str, noise: bool, cutoff: float) -> Scene:
 
 @pytest.mark.parametrize("falloff", ["blinn", "inverse_square"])
 @pytest.mark.parametrize("noise", [False, True])
-def test_the_cut_changes_f_by_no_more_than_the_terms_it_drops(pocl, falloff, noise):
+def test_the_cut_changes_f_by_no_more_than_the_terms_it_drops(renderer, falloff, noise):
     scene = _cloud(falloff, noise, 1e-2)
     pos, rad, st = scene.mesh.arrays()
     rng = np.random.default_rng(5)
     world = rng.uniform(-1.5, 1.5, (1500, 3))
     dmin = np.min(np.linalg.norm(world[:, None] - pos[None], axis=2) / rad[None], axis=1)
     world = world[dmin > 0.3]  # away from the singular centres of inverse_square
-    out, _, exact, prep = eval_kernel(pocl, scene, world)
+    out, _, exact, prep = eval_kernel(renderer, scene, world)
     inside_box = np.all((exact - prep.origin >= 0) & (exact - prep.origin <= prep.box_hi), axis=1)
     exact, got = exact[inside_box], out[inside_box, 3].astype(np.float64)
     f = field_value(exact, scene)

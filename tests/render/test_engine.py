@@ -103,8 +103,8 @@ def _falloff_reference(falloff: str, noise: bool):
 @pytest.mark.parametrize("falloff", list(FALLOFFS))
 @pytest.mark.parametrize("noise", [False, True])
 @pytest.mark.parametrize("method", list(METHODS))
-def test_each_falloff_and_noise(pocl, falloff, noise, method):
-    c = _falloff_errors(pocl, falloff, noise, METHODS[method])
+def test_each_falloff_and_noise(renderer, falloff, noise, method):
+    c = _falloff_errors(renderer, falloff, noise, METHODS[method])
     # The default grid misses two grazing rays of soft + noise, whose chords through F > T
     # (0.005 and 0.008 long, F - T < 6e-5) are shorter than a cell (0.011): a sub-cell feature,
     # what the no-miss mode is for. Every other method and case measures 0.
@@ -126,11 +126,11 @@ def test_each_falloff_and_noise(pocl, falloff, noise, method):
     ],
     ids=["refine-off", "coarse-grid", "coarse-march"],
 )
-def test_tolerances_fail_on_degraded_settings(pocl, render, fails):
+def test_tolerances_fail_on_degraded_settings(renderer, render, fails):
     """The tolerances above can fail: each degraded setting breaks its bound on every case."""
     for falloff in FALLOFFS:
         for noise in (False, True):
-            c = _falloff_errors(pocl, falloff, noise, render)
+            c = _falloff_errors(renderer, falloff, noise, render)
             if fails == "gross":
                 assert c.gross > 0, (falloff, noise, c)
             else:
@@ -152,18 +152,18 @@ def one_sphere(center=(0.0, 0.0, 0.0), w=64, h=48, **cam) -> dict:
     }
 
 
-def test_row_zero_is_the_top_and_columns_run_left_to_right(pocl):
-    up = pocl.render(make(one_sphere((0.0, 0.9, 0.0))))
+def test_row_zero_is_the_top_and_columns_run_left_to_right(renderer):
+    up = renderer.render(make(one_sphere((0.0, 0.9, 0.0))))
     rows = np.nonzero(up.channels["A"].any(axis=1))[0]
     assert rows.mean() < 24  # the sphere above the axis is in the upper rows
-    right = pocl.render(make(one_sphere((0.9, 0.0, 0.0))))
+    right = renderer.render(make(one_sphere((0.9, 0.0, 0.0))))
     cols = np.nonzero(right.channels["A"].any(axis=0))[0]
     assert cols.mean() > 32
 
 
-def test_pixel_centres_and_depth_along_the_view_axis(pocl):
+def test_pixel_centres_and_depth_along_the_view_axis(renderer):
     # odd width and height: the central pixel's centre is exactly on the optical axis
-    f = pocl.render(make(one_sphere(w=65, h=49), channels=["T", "P"]))
+    f = renderer.render(make(one_sphere(w=65, h=49), channels=["T", "P"]))
     # the sphere is symmetric about the axis: coverage is mirror-symmetric about the centre
     a = f.channels["A"]
     assert np.array_equal(a, a[::-1, :]) and np.array_equal(a, a[:, ::-1])
@@ -179,9 +179,9 @@ def test_pixel_centres_and_depth_along_the_view_axis(pocl):
     np.testing.assert_allclose(np.linalg.norm(p, axis=1), r, atol=1e-5)
 
 
-def test_background_is_documented_constant(pocl):
+def test_background_is_documented_constant(renderer):
     scene = make(one_sphere(), z_background=1e10)
-    f = pocl.render(scene)
+    f = renderer.render(scene)
     miss = f.channels["A"] == 0
     assert miss.any()
     assert np.all(f.channels["Z"][miss] == np.float32(1e10))
@@ -189,16 +189,16 @@ def test_background_is_documented_constant(pocl):
 
 
 @pytest.mark.parametrize("method", ["grid", "march"])
-def test_camera_inside_sees_the_inside(pocl, method):
+def test_camera_inside_sees_the_inside(renderer, method):
     doc = one_sphere(w=32, h=24)
     doc["camera"].update(position=[0.1, 0.0, 0.2], look_at=[0.1, 0.0, -1.0])
-    f = pocl.render(make(doc, method=method))
+    f = renderer.render(make(doc, method=method))
     assert f.channels["A"].min() == 1.0
     ref = render_reference(make(doc))
     np.testing.assert_allclose(f.channels["Z"], ref.depth, atol=1e-4)
 
 
-def test_weak_vertices_surface_between_them_is_found(pocl):
+def test_weak_vertices_surface_between_them_is_found(renderer):
     """Each vertex alone stays below T, and F at each vertex stays below T; the surface rises
     between them. A front that stopped where corners fall below T would miss it."""
     doc = {
@@ -219,12 +219,12 @@ def test_weak_vertices_surface_between_them_is_found(pocl):
     assert field_value(np.array([[0.0, 0, 0]]), scene)[0] > 0.9
     # The lens is ~0.1 across, in supports 2.3 wide: the tightened box must shrink to the
     # lens, so that even resolution 32 gives cells small against it.
-    prep, grid = pocl.prepare_grid(make(doc, grid={"resolution": 32}))
+    prep, grid = renderer.prepare_grid(make(doc, grid={"resolution": 32}))
     assert grid is not None and grid.kept.shape[0] > 0
     assert float(np.max(prep.box_hi)) < 0.5, prep.box_hi
     for res in (32, 160, 640):
         s = make(doc, grid={"resolution": res})
-        f = pocl.render(s)
+        f = renderer.render(s)
         ref = render_reference(s)
         assert ref.hit.sum() > 20
         c = compare(f, ref, scene_size(s))
@@ -232,10 +232,10 @@ def test_weak_vertices_surface_between_them_is_found(pocl):
     # The vertex-seeded front: at fine cells the bound over a vertex's own brick stays below T,
     # so it never spreads and the whole lens is lost (why the octree front is the default).
     s = make(doc, grid={"resolution": 640, "front": "vertex"})
-    assert pocl.render(s).channels["A"].sum() == 0
+    assert renderer.render(s).channels["A"].sum() == 0
 
 
-def test_translation_far_from_origin_keeps_relative_accuracy(pocl):
+def test_translation_far_from_origin_keeps_relative_accuracy(renderer):
     base = falloff_doc("soft", True)
     errs = []
     for off in (0.0, 1e5, 1e7):
@@ -254,7 +254,7 @@ def test_translation_far_from_origin_keeps_relative_accuracy(pocl):
             },
         }
         s = make(doc)
-        f = pocl.render(s)
+        f = renderer.render(s)
         ref = render_reference(s)
         errs.append(compare(f, ref, scene_size(s)))
     base_err = errs[0]
@@ -263,15 +263,15 @@ def test_translation_far_from_origin_keeps_relative_accuracy(pocl):
         assert c.depth_p99 <= max(2 * base_err.depth_p99, 2e-5), (c, base_err)
 
 
-def test_no_surface_gives_an_empty_frame(pocl):
+def test_no_surface_gives_an_empty_frame(renderer):
     doc = one_sphere()
     doc["field"]["threshold"] = 1.5  # soft k <= 1: F < T everywhere
-    f = pocl.render(make(doc))
+    f = renderer.render(make(doc))
     assert f.channels["A"].max() == 0
     assert f.stats["corners_evaluated"] == 0
 
 
-def test_singular_field_has_no_nan_or_inf(pocl):
+def test_singular_field_has_no_nan_or_inf(renderer):
     doc = {
         "mesh": {
             "vertices": [[0, 0, 0], [0, 0, 0], [0.3, 0, 0]],
@@ -289,18 +289,18 @@ def test_singular_field_has_no_nan_or_inf(pocl):
         "render": {"channels": ["N", "P", "T", "cost"]},
     }
     for method in ("grid", "march"):
-        f = pocl.render(make(doc, method=method))
+        f = renderer.render(make(doc, method=method))
         assert f.channels["A"].sum() > 10
         for name, arr in f.channels.items():
             assert np.all(np.isfinite(arr)), name
 
 
-def test_cancel_stops_the_render(pocl):
+def test_cancel_stops_the_render(renderer):
     with pytest.raises(RenderCancelled):
-        pocl.render(make(small(MINIMAL)), cancel=lambda: True)
+        renderer.render(make(small(MINIMAL)), cancel=lambda: True)
 
 
-def test_a_cancel_mid_render_stops_it_within_a_launch(pocl, monkeypatch):
+def test_a_cancel_mid_render_stops_it_within_a_launch(renderer, monkeypatch):
     """Kernel launches return at once: a loop that polled between enqueues would have queued
     every band before its first poll and never seen a cancel that comes mid-render. The march
     method polls the hook once per band of BAND_PIXELS // width rows, before that band's launch,
@@ -313,12 +313,12 @@ def test_a_cancel_mid_render_stops_it_within_a_launch(pocl, monkeypatch):
     scene = make(doc, method="march", march={"steps": 200})
     band = make({**doc, "camera": {**doc["camera"], "height": 51}}, method="march",
                 march={"steps": 200})
-    before = pocl.render(band)  # builds the program the full frame uses too
+    before = renderer.render(band)  # builds the program the full frame uses too
     rows = BAND_PIXELS // 1280
     bands = -(-960 // rows)
     assert rows == 51 and bands == 19
 
-    built = pocl.programs.get(KernelSpec.for_scene(scene))
+    built = renderer.programs.get(KernelSpec.for_scene(scene))
     launch = built.kernels["im_render_march"]
     launches: list[cl.Event] = []
 
@@ -340,13 +340,13 @@ def test_a_cancel_mid_render_stops_it_within_a_launch(pocl, monkeypatch):
         return len(polls) >= cancel_at
 
     with pytest.raises(RenderCancelled):
-        pocl.render(scene, cancel=cancel)
+        renderer.render(scene, cancel=cancel)
     assert polls == [(k, True) for k in range(cancel_at)], polls  # stopped at the first True
     assert len(launches) == cancel_at - 1 < bands  # the rest of the frame was never launched
     assert all(done(ev) for ev in launches)  # and nothing of it is left on the queue
 
     launches.clear()
-    after = pocl.render(band)  # the next render works, and draws what it drew before
+    after = renderer.render(band)  # the next render works, and draws what it drew before
     assert len(launches) == 1
     assert before.channels.keys() == after.channels.keys()
     for name, arr in before.channels.items():
@@ -360,12 +360,12 @@ def test_a_cancel_mid_render_stops_it_within_a_launch(pocl, monkeypatch):
         return False
 
     launches.clear()
-    pocl.render(scene, cancel=never)
+    renderer.render(scene, cancel=never)
     assert launched_at_poll == list(range(bands)) and len(launches) == bands
 
 
 @pytest.mark.parametrize("front", ["octree", "vertex"])
-def test_front_keeps_every_brick_the_dense_grid_finds_alive(pocl, front):
+def test_front_keeps_every_brick_the_dense_grid_finds_alive(renderer, front):
     """Dense float64 corners on the same lattice: every brick with a sign change (by a margin
     beyond float32 rounding) must be in the front's table."""
     from isomarch.server.render.reference import field_value
@@ -386,7 +386,7 @@ def test_front_keeps_every_brick_the_dense_grid_finds_alive(pocl, front):
         "render": {"grid": {"resolution": 48, "front": front}},
     }
     scene = Scene.model_validate(doc)
-    prep, grid = pocl.prepare_grid(scene)
+    prep, grid = renderer.prepare_grid(scene)
     lat = grid.lattice
     c = lat.cells
     idx = np.stack(np.meshgrid(*(np.arange(n + 1) for n in c), indexing="ij"), -1).reshape(-1, 3)

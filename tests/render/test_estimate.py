@@ -50,13 +50,13 @@ CASES = {
 
 @pytest.mark.parametrize("name", list(CASES))
 @pytest.mark.parametrize("method", ["grid", "march"])
-def test_the_estimate_bounds_the_device_memory_of_the_frame(pocl, name, method):
+def test_the_estimate_bounds_the_device_memory_of_the_frame(renderer, name, method):
     doc = {**CASES[name], "render": {"method": method, "channels": ["N", "T"]}}
     scene = Scene.model_validate(doc)
     bound = estimate(scene).memory_bytes
-    pocl._prepared.clear()
-    frame = pocl.render(scene)
-    (ready,) = pocl._prepared.values()
+    renderer._prepared.clear()
+    frame = renderer.render(scene)
+    (ready,) = renderer._prepared.values()
     spec = KernelSpec.for_scene(scene)
     w, h = scene.camera.width, scene.camera.height
     outputs = w * h * 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance)

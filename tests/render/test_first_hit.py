@@ -28,11 +28,11 @@ def two_balls(width: int = 1280, height: int = 720, **render) -> Scene:
     return Scene.model_validate(doc)
 
 
-def test_readme_scene_pixel_is_the_front_surface(pocl):
+def test_readme_scene_pixel_is_the_front_surface(renderer):
     """The README's own document at 640x480: pixel (199, 230) was drawn at Z = 4.1345, the exit
     surface, where F first crosses T at 3.7261."""
     scene = Scene.model_validate(MINIMAL)
-    frame = pocl.render(scene)
+    frame = renderer.render(scene)
     ref = render_reference(scene)
     assert ref.hit[230, 199] and abs(ref.depth[230, 199] - 3.7261) < 1e-3
     assert abs(frame.channels["Z"][230, 199] - ref.depth[230, 199]) < 1e-4
@@ -44,7 +44,7 @@ def test_readme_scene_pixel_is_the_front_surface(pocl):
     # weakness. Measured 1 miss of 307,200 pixels at 160 cells; at 320 cells none.
     assert c.misses <= 3, c
     fine = Scene.model_validate({**MINIMAL, "render": {"grid": {"resolution": 320}}})
-    c = compare(pocl.render(fine), ref, scene_size(scene))
+    c = compare(renderer.render(fine), ref, scene_size(scene))
     assert c.gross == 0, c
 
 
@@ -54,33 +54,33 @@ def two_balls_ref():
 
 
 @pytest.mark.parametrize("resolution", [160, 320, 640])
-def test_two_balls_full_hd_frame_has_no_gross_pixel(pocl, two_balls_ref, resolution):
+def test_two_balls_full_hd_frame_has_no_gross_pixel(renderer, two_balls_ref, resolution):
     """Finer grids made it worse: 2, 8 and 23 gross pixels at 160, 320 and 640 before."""
     scene = two_balls(grid={"resolution": resolution})
-    c = compare(pocl.render(scene), two_balls_ref, scene_size(scene))
+    c = compare(renderer.render(scene), two_balls_ref, scene_size(scene))
     assert c.gross == 0, c
     assert c.depth_max < 1e-4, c  # measured <= 4e-6
 
 
-def test_coarse_grid_never_hits_a_wrong_root(pocl, two_balls_ref):
+def test_coarse_grid_never_hits_a_wrong_root(renderer, two_balls_ref):
     """At 40 cells the interpolant's root lies cells away from F's on rays that clip a cell:
     the true-field search is sized in cells, so no hit is declared spurious or moved to another
     layer. The interpolant still misses the rim where F exceeds T by less than its error in
     cells without an inside corner (the grid's known weakness on sub-cell features): 28 of
     921,600 pixels, all silhouette misses."""
     scene = two_balls(grid={"resolution": 40})
-    c = compare(pocl.render(scene), two_balls_ref, scene_size(scene))
+    c = compare(renderer.render(scene), two_balls_ref, scene_size(scene))
     assert c.wrong_depth == 0 and c.false_hits == 0, c
     assert c.misses <= 2 * 28, c
     assert c.depth_max < 1e-4, c
 
 
-def _lattice_aligned_scenes(pocl):
+def _lattice_aligned_scenes(renderer):
     """Axis-aligned cameras whose central row and column run in lattice planes: through a cell
     edge inside a brick, along a brick edge and through a brick corner, both ways along each
     axis. Odd image sizes put the central ray exactly on the axis."""
     base = two_balls(65, 49)
-    prep, grid = pocl.prepare_grid(base)
+    prep, grid = renderer.prepare_grid(base)
     lat = grid.lattice
     centre_cells = np.floor((np.array([0.0, 0.0, 0.0]) - prep.origin) / lat.cell).astype(int)
     out = []
@@ -102,11 +102,11 @@ def _lattice_aligned_scenes(pocl):
     return out
 
 
-def test_rays_on_cell_and_brick_faces_and_edges(pocl):
+def test_rays_on_cell_and_brick_faces_and_edges(renderer):
     bad = []
-    for name, scene in _lattice_aligned_scenes(pocl):
+    for name, scene in _lattice_aligned_scenes(renderer):
         ref = render_reference(scene)
-        c = compare(pocl.render(scene), ref, scene_size(scene))
+        c = compare(renderer.render(scene), ref, scene_size(scene))
         assert ref.hit.sum() > 100, name
         if c.gross or c.depth_max >= 1e-4:
             bad.append((name, c))
@@ -114,7 +114,7 @@ def test_rays_on_cell_and_brick_faces_and_edges(pocl):
 
 
 @pytest.mark.parametrize("noise", [False, True])
-def test_camera_inside_the_surface_sees_the_inside_first(pocl, noise):
+def test_camera_inside_the_surface_sees_the_inside_first(renderer, noise):
     """The ray starts inside: the sign it carries comes from the cell or brick it starts in."""
     doc = copy.deepcopy(MINIMAL)
     if not noise:
@@ -123,6 +123,6 @@ def test_camera_inside_the_surface_sees_the_inside_first(pocl, noise):
                          height=120, fov_y_deg=70)
     scene = Scene.model_validate(doc)
     ref = render_reference(scene)
-    c = compare(pocl.render(scene), ref, scene_size(scene))
+    c = compare(renderer.render(scene), ref, scene_size(scene))
     assert ref.hit.all()
     assert c.gross == 0, c

@@ -12,8 +12,8 @@ from .helpers import MINIMAL
 DOC = {**MINIMAL, "camera": {**MINIMAL["camera"], "width": 64, "height": 48}}
 
 
-def test_default_channels_only(pocl):
-    frame = pocl.render(Scene.model_validate(DOC))
+def test_default_channels_only(renderer):
+    frame = renderer.render(Scene.model_validate(DOC))
     header, ch = decode_exr(frame.to_exr())
     assert sorted(ch) == ["A", "B", "G", "R", "Z"]
     assert ch["R"].dtype == np.float16 and ch["Z"].dtype == np.float32
@@ -26,9 +26,9 @@ def test_default_channels_only(pocl):
     assert "ZIP" in str(header["compression"]).upper()
 
 
-def test_requested_channels_and_header(pocl):
+def test_requested_channels_and_header(renderer):
     scene = Scene.model_validate({**DOC, "render": {"channels": ["N", "P", "T", "cost"]}})
-    frame = pocl.render(scene)
+    frame = renderer.render(scene)
     header, ch = decode_exr(frame.to_exr())
     assert {"N.X", "N.Y", "N.Z", "P.X", "P.Y", "P.Z", "T", "cost"} <= set(ch)
     for name in ("N.X", "P.Y", "T", "cost"):
@@ -43,8 +43,8 @@ def test_requested_channels_and_header(pocl):
     assert header["isomarch/corners_evaluated"] == frame.stats["corners_evaluated"]
 
 
-def test_a_rendered_frame_names_its_software_and_colour_space(pocl):
-    header, _ = decode_exr(pocl.render(Scene.model_validate(DOC)).to_exr())
+def test_a_rendered_frame_names_its_software_and_colour_space(renderer):
+    header, _ = decode_exr(renderer.render(Scene.model_validate(DOC)).to_exr())
     assert header["software"].startswith("isomarch ")
     assert header["colorInteropID"] == "lin_rec709_scene"
     assert len(header["chromaticities"]) == 8

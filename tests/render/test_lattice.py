@@ -41,23 +41,23 @@ def test_world_lattice_is_snapped_to_bricks_and_covers_the_box(offset):
     np.testing.assert_allclose(moved.pos + moved.origin, prep.pos + prep.origin, atol=1e-9)
 
 
-def test_a_vertex_moving_a_little_keeps_every_cell(pocl):
+def test_a_vertex_moving_a_little_keeps_every_cell(renderer):
     """Frames whose vertices move by a fraction of a cell sit on one lattice: same cell edge,
     same world origin, and the corners of bricks the move does not reach are bit-identical."""
     doc = copy.deepcopy(MINIMAL)
     del doc["field"]["noise"]
     a = Scene.model_validate(doc)
-    prep_a, grid_a = pocl.prepare_grid(a)
+    prep_a, grid_a = renderer.prepare_grid(a)
     cell = grid_a.lattice.cell
     doc["mesh"]["vertices"][1] = [0.4 + 0.37 * cell, 0.21 * cell, 0.0]
-    prep_b, grid_b = pocl.prepare_grid(Scene.model_validate(doc))
+    prep_b, grid_b = renderer.prepare_grid(Scene.model_validate(doc))
     assert grid_b.lattice.cell == cell
     np.testing.assert_array_equal(prep_a.origin, prep_b.origin)
     assert grid_a.lattice.bricks == grid_b.lattice.bricks
     corners = []
     for grid in (grid_a, grid_b):
         host = np.empty((grid.kept.shape[0], (BRICK + 1) ** 3), np.float32)
-        cl.enqueue_copy(pocl.queue, host, grid.corners_dev)
+        cl.enqueue_copy(renderer.queue, host, grid.corners_dev)
         corners.append({tuple(b): host[i] for i, b in enumerate(grid.kept.tolist())})
     bsize = grid_a.lattice.brick_size
     # bricks wholly left of the moved vertex's support (x < 0.4 - 0.7)

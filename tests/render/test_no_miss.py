@@ -68,28 +68,28 @@ def references():
     ],
     ids=["no_miss-40", "no_miss-160", "segment"],
 )
-def test_sub_cell_features_have_no_gross_pixel(pocl, references, name, render):
+def test_sub_cell_features_have_no_gross_pixel(renderer, references, name, render):
     ref = references[name]
     assert ref.hit.sum() > 50, "the case must show its feature"
     scene = _scene(name, **render)
-    c = compare(pocl.render(scene), ref, scene_size(scene))
+    c = compare(renderer.render(scene), ref, scene_size(scene))
     assert c.gross == 0, c
     assert c.depth_max < 2e-4, c
 
 
-def test_the_default_grid_misses_them(pocl, references):
+def test_the_default_grid_misses_them(renderer, references):
     """What the two modes are for: at 40 cells the default grid loses some of these pixels,
     so the test above can fail."""
     gross = {}
     for name in CASES:
         scene = _scene(name, grid={"resolution": 40})
-        gross[name] = compare(pocl.render(scene), references[name], scene_size(scene)).gross
+        gross[name] = compare(renderer.render(scene), references[name], scene_size(scene)).gross
     assert sum(gross.values()) > 0, gross
 
 
-def test_no_miss_code_is_compiled_only_when_asked(pocl):
-    off = pocl.programs.get(_spec(no_miss=False))
-    on = pocl.programs.get(_spec(no_miss=True))
+def test_no_miss_code_is_compiled_only_when_asked(renderer):
+    off = renderer.programs.get(_spec(no_miss=False))
+    on = renderer.programs.get(_spec(no_miss=True))
     assert "im_maybe_cells" not in off.kernels and "im_maybe_cells" in on.kernels
     names = {n.strip() for n in off.program.get_info(0x1168).split(";")}  # KERNEL_NAMES
     assert "im_maybe_cells" not in names

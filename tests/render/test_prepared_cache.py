@@ -26,10 +26,10 @@ def scene(**changes) -> Scene:
 
 
 @pytest.fixture
-def fresh(pocl):
-    pocl._prepared.clear()
-    yield pocl
-    pocl._prepared.clear()
+def fresh(renderer):
+    renderer._prepared.clear()
+    yield renderer
+    renderer._prepared.clear()
 
 
 @pytest.mark.parametrize("method", ["grid", "march", "segment"])

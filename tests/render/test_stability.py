@@ -7,9 +7,10 @@ error p99; and to no gross pixel at all (FIELD.md section 8: a coverage disagree
 off by more than 1e-3 of the size; a p99 bound alone would let 1% of the pixels be wrong by any
 amount), with the largest depth error under DEPTH_MAX. Every hit must lie on the surface: its
 distance estimate |F - T| / |grad F| (float64, at the hit rebuilt from the T channel) below 1e-3
-of the size, which needs no reference at all. No channel may hold a NaN or an Inf. A translated or scaled copy is held
-to the same bound as the case it copies, and its errors to twice that case's (plus one pixel of
-coverage and 1e-6 of the size in depth: the rounding of float32 coordinates in a local frame).
+of the size, which needs no reference at all. No channel may hold a NaN or an Inf. A translated
+or scaled copy is held to the same bound as the case it copies, and its errors to twice that
+case's (plus one pixel of coverage and 1e-6 of the size in depth: the rounding of float32
+coordinates in a local frame).
 
 Where a case fails because of the renderer, its test is marked xfail(strict=True) with the
 diagnosis, so a fix shows up as an XPASS to remove the mark.
@@ -107,10 +108,10 @@ def _params():
 
 
 @pytest.mark.parametrize("name, method", _params())
-def test_case_within_its_bound(pocl, name, method):
+def test_case_within_its_bound(renderer, name, method):
     case = CASES[name]
     bound = case.bound
-    c, nonfinite, hit, off = _measure(pocl, name, method)
+    c, nonfinite, hit, off = _measure(renderer, name, method)
     assert hit > 0.01, "the case must show a surface at this image size"
     assert not nonfinite, f"NaN or Inf in {nonfinite}"
     assert off == 0, f"{off} hits off the surface by more than {OFF_SURFACE:g} of the size"
@@ -126,12 +127,12 @@ COPIES = [(n, c.base) for n, c in CASES.items() if c.base is not None]
 
 @pytest.mark.parametrize("name, base", COPIES, ids=[n for n, _ in COPIES])
 @pytest.mark.parametrize("method", list(METHODS))
-def test_copy_errors_within_twice_the_originals(pocl, name, base, method):
+def test_copy_errors_within_twice_the_originals(renderer, name, base, method):
     """A translated or scaled copy: the same bound as the original (test above, and here for a
     base outside the stiff and extreme groups), and errors within twice the original's."""
     assert ALL[name].bound == ALL[base].bound
-    c, nonfinite, _, off = _measure(pocl, name, method)
-    b, b_nonfinite, _, b_off = _measure(pocl, base, method)
+    c, nonfinite, _, off = _measure(renderer, name, method)
+    b, b_nonfinite, _, b_off = _measure(renderer, base, method)
     assert not nonfinite and not b_nonfinite
     one_pixel = 1.0 / (SIZE[0] * SIZE[1])
     assert c.coverage_disagree <= 2 * b.coverage_disagree + one_pixel, (c, b)
