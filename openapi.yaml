@@ -2465,10 +2465,51 @@ components:
           description: 'JSON pointer into the scene, e.g. /camera/position
 
 
-            A JSON pointer (RFC 6901) to a member: not ''/'', at most 16 tokens.'
+            A JSON pointer (RFC 6901) to a member of the scene, never into a value (the track''s patch
+            sets the member whole).'
           title: Path
           type: string
-          pattern: ^(/[^/]+|(/[^/]*){2,16})$
+          enum:
+          - /mesh
+          - /mesh/vertices
+          - /mesh/radius
+          - /mesh/strength
+          - /field
+          - /field/falloff
+          - /field/threshold
+          - /field/sharpness
+          - /field/noise
+          - /field/noise/amplitude
+          - /field/noise/frequency
+          - /field/noise/octaves
+          - /field/noise/lacunarity
+          - /field/noise/gain
+          - /field/noise/offset
+          - /camera
+          - /camera/position
+          - /camera/look_at
+          - /camera/up
+          - /camera/fov_y_deg
+          - /camera/width
+          - /camera/height
+          - /camera/near
+          - /camera/far
+          - /render
+          - /render/method
+          - /render/grid
+          - /render/grid/resolution
+          - /render/grid/substeps
+          - /render/grid/no_miss
+          - /render/grid/front
+          - /render/march
+          - /render/march/steps
+          - /render/segment
+          - /render/segment/resolution
+          - /render/bisect_iters
+          - /render/refine_iters
+          - /render/tail_cutoff
+          - /render/channels
+          - /render/z_background
         from:
           $ref: '#/components/schemas/TrackValue'
           description: value at the first frame

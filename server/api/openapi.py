@@ -7,7 +7,8 @@ to the components here.
 
 Some rules live in the models' validators, which pydantic cannot export: :func:`_validator_rules`
 writes each into the schema, as a JSON Schema construct where one can say it (a job needs
-``frames`` or ``animate``: ``anyOf`` of ``required``; a track's path: a ``pattern``) and in the
+``frames`` or ``animate``: ``anyOf`` of ``required``; a track's path: an ``enum`` of the scene's
+members) and in the
 descriptions where none can (a camera's ``look_at`` differs from its ``position``).
 tests/contract/test_openapi.py checks each construct against the models on examples, so that
 the two cannot drift apart unseen.
@@ -15,13 +16,15 @@ the two cannot drift apart unseen.
 
 from __future__ import annotations
 
+import typing
 from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from pydantic import BaseModel
 from pydantic.json_schema import models_json_schema
 
-from ..jobs.model import MAX_POINTER_DEPTH, JobDocument
+from ..jobs.model import JobDocument
 from ..render.scene import MAX_COORD, Scene
 
 TITLE = "isomarch"
@@ -31,9 +34,20 @@ DESCRIPTION = (
     "FIELD.md; every error has the one Error body."
 )
 
-#: A track's path: a JSON pointer to a member ('/camera/position'): not '' nor '/', at most
-#: MAX_POINTER_DEPTH tokens (model.Track's validator)
-TRACK_PATH_PATTERN = rf"^(/[^/]+|(/[^/]*){{2,{MAX_POINTER_DEPTH}}})$"
+
+def scene_members(model: type[BaseModel] = Scene, prefix: str = "") -> list[str]:
+    """Every JSON pointer to a member of the scene model ('/camera', '/camera/position', ...,
+    '/field/noise/offset'): what model.Track's validator takes as a path, and nothing else."""
+    out: list[str] = []
+    for name, info in model.model_fields.items():
+        pointer = f"{prefix}/{name}"
+        out.append(pointer)
+        options = typing.get_args(info.annotation) or (info.annotation,)
+        nested = [t for t in options if isinstance(t, type) and issubclass(t, BaseModel)]
+        if nested:
+            out += scene_members(nested[0], pointer)
+    return out
+
 
 #: The largest float64: a track's integer ends beyond it overflow (model._finite_numbers)
 FLOAT_MAX = 1.7976931348623157e308
@@ -111,9 +125,9 @@ def _validator_rules(components: dict[str, Any]) -> None:
     }
     track = components["Track"]
     path = track["properties"]["path"]
-    path["pattern"] = TRACK_PATH_PATTERN
-    _describe(path, f"A JSON pointer (RFC 6901) to a member: not '/', at most "
-              f"{MAX_POINTER_DEPTH} tokens.")
+    path["enum"] = scene_members()
+    _describe(path, "A JSON pointer (RFC 6901) to a member of the scene, never into a value "
+              "(the track's patch sets the member whole).")
     for end in ("from", "to"):
         track["properties"][end] = {
             "$ref": "#/components/schemas/TrackValue",
