@@ -15,6 +15,8 @@ from typing import Annotated
 import typer
 from pydantic import ValidationError
 
+from .command_line import fail, logging_config, settings_error
+
 app = typer.Typer(
     help="isomarch render service: ray-traces implicit surfaces with OpenCL.",
     no_args_is_help=True,
@@ -25,65 +27,6 @@ app = typer.Typer(
 @app.callback()
 def _root() -> None:
     """isomarch render service."""  # a callback keeps subcommands named even while only one
-
-
-def _fail(message: str, code: int = 2) -> typer.Exit:
-    typer.echo(f"isomarch-server: {message}", err=True)
-    return typer.Exit(code)
-
-
-def _settings_error(exc: ValidationError) -> str:
-    lines = ["invalid settings:"]
-    for e in exc.errors(include_url=False, include_input=False):
-        name = ".".join(str(p) for p in e["loc"]) or "(settings)"
-        env = f" (ISOMARCH_{name.upper()})" if e["loc"] else ""
-        lines.append(f"  {name}{env}: {e['msg']}")
-    return "\n".join(lines)
-
-
-#: every line the server logs: when (local time, milliseconds), how bad, which logger, what
-LOG_FORMAT = "%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s"
-LOG_DATEFMT = "%Y-%m-%d %H:%M:%S"
-
-
-def logging_config(level: str) -> dict[str, object]:
-    """The logging of `serve`: the service's loggers and uvicorn's (its access log too), each
-    line with a timestamp, on stderr."""
-    level = level.upper()
-    return {
-        "version": 1,
-        "disable_existing_loggers": False,
-        "formatters": {
-            "default": {"format": LOG_FORMAT, "datefmt": LOG_DATEFMT},
-            "access": {
-                "()": "uvicorn.logging.AccessFormatter",
-                "fmt": LOG_FORMAT.replace(
-                    "%(message)s",
-                    '%(client_addr)s - "%(request_line)s" %(status_code)s',
-                ),
-                "datefmt": LOG_DATEFMT,
-                "use_colors": False,
-            },
-        },
-        "handlers": {
-            "default": {
-                "class": "logging.StreamHandler",
-                "formatter": "default",
-                "stream": "ext://sys.stderr",
-            },
-            "access": {
-                "class": "logging.StreamHandler",
-                "formatter": "access",
-                "stream": "ext://sys.stderr",
-            },
-        },
-        "loggers": {
-            "uvicorn": {"handlers": ["default"], "level": level, "propagate": False},
-            "uvicorn.error": {"level": level},
-            "uvicorn.access": {"handlers": ["access"], "level": level, "propagate": False},
-        },
-        "root": {"handlers": ["default"], "level": level},
-    }
 
 
 @app.command()
@@ -115,9 +58,9 @@ def serve(
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
-        raise _fail(_settings_error(exc)) from None
+        raise fail(settings_error(exc)) from None
     except SettingsFileError as exc:
-        raise _fail(str(exc)) from None
+        raise fail(str(exc)) from None
 
     # One server per data directory, decided before any start-up work: a second server must
     # not open the job store, let alone requeue the frames the first one is rendering.
@@ -127,9 +70,9 @@ def serve(
     try:
         lock.acquire()
     except DataDirLocked as exc:
-        raise _fail(str(exc), code=1) from None
+        raise fail(str(exc), code=1) from None
     except OSError as exc:
-        raise _fail(
+        raise fail(
             f"cannot lock the data directory {settings.data_dir}: {exc.strerror or exc}", code=1
         ) from None
 
@@ -142,14 +85,14 @@ def serve(
             connect(str(settings.redis_url)).close()
         except FarmUnavailable as exc:
             lock.release()
-            raise _fail(f"farm mode: {exc}", code=1) from None
+            raise fail(f"farm mode: {exc}", code=1) from None
 
     log_config = logging_config(settings.log_level)
     logging.config.dictConfig(log_config)
     try:
         api = create_app(settings)
     except Exception as exc:  # no device, no platform, a kernel that does not build
-        raise _fail(f"cannot start the renderers ({settings.devices}): {exc}", code=1) from None
+        raise fail(f"cannot start the renderers ({settings.devices}): {exc}", code=1) from None
 
     uvicorn.run(
         api,

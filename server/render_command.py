@@ -15,6 +15,8 @@ from typing import Annotated, Any
 import typer
 from pydantic import ValidationError
 
+from .command_line import fail
+
 
 def format_validation_error(exc: ValidationError, prefix: str = "") -> str:
     """One line per problem: the dotted field path, then pydantic's message."""
@@ -26,8 +28,7 @@ def format_validation_error(exc: ValidationError, prefix: str = "") -> str:
 
 
 def _fail(message: str, code: int = 2) -> typer.Exit:
-    typer.echo(f"isomarch-server render: {message}", err=True)
-    return typer.Exit(code)
+    return fail(message, code, command="render")
 
 
 def _merge(doc: dict[str, Any], path: tuple[str, ...], value: Any) -> None:

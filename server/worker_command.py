@@ -28,10 +28,11 @@ from typing import Annotated
 import typer
 from pydantic import ValidationError
 
+from .command_line import LOG_DATEFMT, LOG_FORMAT, fail, settings_error
+
 
 def _fail(message: str, code: int = 2) -> typer.Exit:
-    typer.echo(f"isomarch-server worker: {message}", err=True)
-    return typer.Exit(code)
+    return fail(message, code, command="worker")
 
 
 def worker_command(
@@ -84,7 +85,6 @@ def worker_command(
     ] = None,
 ) -> None:
     """Render frames of farm jobs (RQ) until stopped."""
-    from .cli import _settings_error
     from .jobs import farm
     from .settings import Settings, SettingsFileError
 
@@ -101,13 +101,12 @@ def worker_command(
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
-        raise _fail(_settings_error(exc)) from None
+        raise _fail(settings_error(exc)) from None
     except SettingsFileError as exc:
         raise _fail(str(exc)) from None
     if not settings.redis_url:
         raise _fail("give the farm's Redis: --redis URL (or ISOMARCH_REDIS_URL)")
     root = settings.frames_root
-    from .cli import LOG_DATEFMT, LOG_FORMAT
 
     logging.basicConfig(
         level=settings.log_level.upper(), format=LOG_FORMAT, datefmt=LOG_DATEFMT
