@@ -5,6 +5,14 @@ deep-copied the whole scene once per frame (43 s and 2.3 GB of peak RSS here); n
 validated once and each frame's patch against it, only patches are stored, and the work of one
 submission is bounded (max_job_expanded_bytes).
 
+Acceptance (issue 13): under 100 MB above the idle server, and an answer within 2 s. Measured
+here (2 cores shared with other test runs, load average 3.5 to 4, so not quiet; -s prints each
+run): 0.18 to 0.35 s and +7 to +16 MB peak RSS over six runs of the two documents, so 2 s holds
+with a margin of about 6x. The tests assert what makes it so, which a loaded CI cannot
+perturb: the 20,000 vertices are validated once, no frame is expanded into a whole scene, and
+the JSON validated in all is about the body's size (it was 400 scenes). The wall clock is only
+a backstop (BACKSTOP_S) against a return to per-frame scenes, which took 31 to 43 s.
+
 The renderer here is the real one's estimate and a render that holds until it is canceled, so
 nothing renders during the measurement and the job is deleted after it.
 """
@@ -25,6 +33,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from isomarch.server.app import create_app
+from isomarch.server.jobs import model
+from isomarch.server.render import scene as scene_models
 from isomarch.server.render.engine import RenderCancelled, Renderer
 
 from .helpers import api_settings, scene
@@ -32,6 +42,10 @@ from .helpers import api_settings, scene
 VERTICES = 20_000
 FRAMES = 400
 PAGE = os.sysconf("SC_PAGE_SIZE")
+#: a wall-clock bound no loaded machine reaches while the work is bounded: 10x the slowest
+#: submission measured (0.35 s), 2x the acceptance figure of 2 s; the per-frame scenes of old
+#: took 31 to 43 s
+BACKSTOP_S = 4.0
 
 
 class Held:
@@ -79,6 +93,56 @@ class PeakRss:
         return (self.peak - self.base) / 1e6
 
 
+class Work:
+    """What a submission validates and builds, counted while the block runs: the JSON text
+    each scene model validates (a section, or a whole scene), how often the big mesh's
+    vertices are among it, and the frames the job model expands into whole scenes
+    (``model.merge_patch`` of the job's scene: the old per-frame copy)."""
+
+    MODELS = ("Scene", "Mesh", "FieldSpec", "Camera", "RenderSettings")
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.mp = monkeypatch
+        self.validated_bytes = 0
+        self.vertex_reads = 0
+        self.expansions = 0
+
+    def __enter__(self) -> Work:
+        for name in self.MODELS:
+            cls = getattr(scene_models, name)
+            self.mp.setattr(cls, "model_validate_json", classmethod(self._spy(cls)))
+        merge = model.merge_patch
+
+        def counted_merge(target: Any, patch: Any) -> Any:
+            if _holds_the_mesh(target):
+                self.expansions += 1
+            return merge(target, patch)
+
+        self.mp.setattr(model, "merge_patch", counted_merge)
+        return self
+
+    def _spy(self, cls: Any) -> Callable[..., Any]:
+        original = cls.model_validate_json.__func__
+
+        def spy(klass: Any, data: str | bytes, **kwargs: Any) -> Any:
+            self.validated_bytes += len(data)
+            if len(data) > 10 * VERTICES:  # the vertices' JSON is about 20 bytes each
+                self.vertex_reads += 1
+            return original(klass, data, **kwargs)
+
+        return spy
+
+    def __exit__(self, *exc: object) -> None:
+        self.mp.undo()
+
+
+def _holds_the_mesh(doc: Any) -> bool:
+    if not isinstance(doc, dict):
+        return False
+    mesh = doc.get("mesh", doc)
+    return isinstance(mesh, dict) and len(mesh.get("vertices") or ()) >= VERTICES
+
+
 def big_scene() -> dict[str, Any]:
     rng = np.random.default_rng(13)
     doc = scene(**{"render.grid.resolution": 16})
@@ -114,12 +178,14 @@ def _frames(base: dict[str, Any]) -> dict[str, Any]:
 
 @pytest.mark.parametrize("make", [_animate, _frames], ids=["animate", "frames"])
 def test_a_20000_vertex_400_frame_job_is_checked_in_bounded_time_and_memory(
-    client: TestClient, make: Callable[[dict[str, Any]], dict[str, Any]]
+    client: TestClient,
+    make: Callable[[dict[str, Any]], dict[str, Any]],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     body = json.dumps(make(big_scene())).encode()
     assert len(body) < 1_000_000
     client.get("/v1/health")
-    with PeakRss() as mem:
+    with Work(monkeypatch) as work, PeakRss() as mem:
         t0 = time.monotonic()
         r = client.post("/v1/jobs", content=body, headers={"Content-Type": "application/json"})
         took = time.monotonic() - t0
@@ -127,10 +193,17 @@ def test_a_20000_vertex_400_frame_job_is_checked_in_bounded_time_and_memory(
     job = r.json()
     try:
         assert job["frame_count"] == FRAMES
-        print(f"\n{make.__name__}: {took:.2f} s, peak RSS +{mem.grew_mb:.1f} MB")
+        print(
+            f"\n{make.__name__}: {took:.2f} s, peak RSS +{mem.grew_mb:.1f} MB, "
+            f"{work.validated_bytes / 1e6:.2f} MB of JSON validated for a "
+            f"{len(body) / 1e6:.2f} MB body"
+        )
         assert mem.grew_mb < 100, f"the submission grew RSS by {mem.grew_mb:.0f} MB"
-        # 43 s before (2 cores); a bound far above the 0.3 s it takes, for a loaded machine
-        assert took < 5.0, f"the submission took {took:.1f} s"
+        # the work: the vertices read once, no frame made a whole scene, the body's size in all
+        assert work.vertex_reads == 1, work.vertex_reads
+        assert work.expansions == 0, work.expansions
+        assert work.validated_bytes < 1.5 * len(body), (work.validated_bytes, len(body))
+        assert took < BACKSTOP_S, f"the submission took {took:.1f} s"
         # the store keeps each frame's patch, not its scene
         with sqlite3.connect(client.data_dir / "jobs.sqlite3") as db:  # type: ignore[attr-defined]
             n, longest = db.execute(
@@ -141,7 +214,9 @@ def test_a_20000_vertex_400_frame_job_is_checked_in_bounded_time_and_memory(
         assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204
 
 
-def test_a_mesh_animation_does_not_reread_the_vertices_per_frame(client: TestClient) -> None:
+def test_a_mesh_animation_does_not_reread_the_vertices_per_frame(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A radius track changes the mesh section of every frame, but not its vertices: each
     frame checks the radius, not the 20,000 vertices (the grid estimate still runs per
     distinct radius: 40 frames of it)."""
@@ -149,11 +224,13 @@ def test_a_mesh_animation_does_not_reread_the_vertices_per_frame(client: TestCli
         "scene": big_scene(),
         "animate": {"count": 40, "tracks": [{"path": "/mesh/radius", "from": 0.05, "to": 0.06}]},
     }
-    t0 = time.monotonic()
-    r = client.post("/v1/jobs", json=doc)
-    took = time.monotonic() - t0
+    with Work(monkeypatch) as work:
+        t0 = time.monotonic()
+        r = client.post("/v1/jobs", json=doc)
+        took = time.monotonic() - t0
     assert r.status_code == 201, r.text
-    assert took < 5.0
+    assert (work.vertex_reads, work.expansions) == (1, 0), vars(work)
+    assert took < BACKSTOP_S
     assert client.delete(f"/v1/jobs/{r.json()['id']}").status_code == 204
 
 
