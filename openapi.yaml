@@ -456,10 +456,13 @@ paths:
                 $ref: '#/components/schemas/Error'
         '422':
           description: 'The document (or the Idempotency-Key) is invalid, or one frame''s scene is invalid
-            or over a render limit. For a frame, field is ''frames.<k>.<field of the scene>'' (e.g. frames.17.camera.width)
-            and the message starts with ''frame <k>: ''; more frames than max_job_frames, or frames whose
-            check takes more than max_job_expanded_bytes of work (see JobDocument), are refused with code
-            limit_exceeded, that limit and setting.'
+            or over a render limit. For a frame, field is ''frames.<k>.<field of the scene>'' (k its index
+            in the document, e.g. frames.17.camera.width) and the message starts with ''frame <n>: ''
+            (n its number, first_frame + k); a stored mesh file that is not stored (or was deleted meanwhile)
+            is refused at frames.<k>.mesh.file (scene.mesh.file when the scene names it); more frames
+            than max_job_frames, or frames whose check takes more than max_job_expanded_bytes of work
+            (see JobDocument), are refused with code limit_exceeded, that limit and setting. A track whose
+            path names no scene member is refused at animate.tracks.<i>.path.'
           content:
             application/json:
               schema:
@@ -749,9 +752,11 @@ paths:
         required: true
         schema:
           type: integer
-          description: the frame number, from 0
+          description: 'the frame number: the job''s first_frame plus the frame''s index in the document
+            (from 0 by default; /frames/1001 is the first frame of a job with first_frame 1001)'
           title: Frame
-        description: the frame number, from 0
+        description: 'the frame number: the job''s first_frame plus the frame''s index in the document
+          (from 0 by default; /frames/1001 is the first frame of a job with first_frame 1001)'
       - name: If-None-Match
         in: header
         required: false
@@ -1109,7 +1114,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Error'
         '409':
-          description: The job has no failed or canceled frame to retry.
+          description: The job has no failed or canceled frame to retry, or a stored mesh file it names
+            was deleted since it finished (field mesh.file; upload it again first).
           content:
             application/json:
               schema:
@@ -1130,6 +1136,386 @@ paths:
           description: 'Insufficient Storage: the server''s disk (its job store or its frames) is full,
             so the change could not be written and nothing was changed (code insufficient_storage). Try
             again after Retry-After seconds; GET /v1/health says ''degraded'' meanwhile.'
+          headers:
+            Retry-After:
+              description: seconds to wait before trying again
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+  /v1/meshes:
+    post:
+      tags:
+      - meshes
+      summary: Store a mesh or point file (a particle cache) under its SHA-256
+      operationId: submitMesh
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: format
+        in: query
+        required: false
+        schema:
+          description: 'the file''s format, checked against its contents (default: told from them)'
+          title: Format
+          enum:
+          - obj
+          - ply
+          - npy
+          - npz
+          type: string
+        description: 'the file''s format, checked against its contents (default: told from them)'
+      responses:
+        '201':
+          description: The file, stored.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/StoredMesh'
+          headers:
+            Location:
+              description: the file's URL, /v1/meshes/{id}
+              schema:
+                type: string
+        '200':
+          description: 'The service has this file already (same SHA-256): its record, unchanged. Nothing
+            was read or stored.'
+          headers:
+            Location:
+              description: the file's URL, /v1/meshes/{id}
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/StoredMesh'
+        '400':
+          description: The body cannot be read (bad Content-Length).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '413':
+          description: The file is larger than max_mesh_upload_bytes (limit and setting say so); nothing
+            was stored.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '415':
+          description: 'The Content-Type names a format the service does not read (STL, or another type):
+            send one of the documented types, or application/octet-stream.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: 'The file cannot be read (field body: the message says why, e.g. a PLY header without
+            end_header, a vertex with 2 coordinates, a negative radius at index 17), has more points than
+            max_vertices (code limit_exceeded), or its contents are not the format that format or Content-Type
+            names (field format or Content-Type).'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '507':
+          description: 'Insufficient Storage: the storage root''s disk is full; nothing was stored or
+            removed. Try again after Retry-After seconds.'
+          headers:
+            Retry-After:
+              description: seconds to wait before trying again
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+      requestBody:
+        required: true
+        description: 'The file itself: OBJ (vertices; faces ignored), PLY (ascii or binary; vertex properties
+          radius / pscale / scale and strength / density read as per-point attributes), NPY ((N, 3), (N,
+          4) with radius, (N, 5) with radius and strength) or NPZ (P or positions, radius / pscale, strength
+          / density). The format is told from the contents; Content-Type may name it (model/obj, application/x-ply,
+          application/x-npy, application/x-npz) or be application/octet-stream. STL is not read: convert
+          it to PLY or OBJ. At most max_mesh_upload_bytes, and max_vertices points.'
+        content:
+          application/octet-stream:
+            schema:
+              type: string
+              format: binary
+          model/obj:
+            schema:
+              type: string
+              format: binary
+          application/x-ply:
+            schema:
+              type: string
+              format: binary
+          model/x-ply:
+            schema:
+              type: string
+              format: binary
+          application/x-npy:
+            schema:
+              type: string
+              format: binary
+          application/x-npz:
+            schema:
+              type: string
+              format: binary
+    get:
+      tags:
+      - meshes
+      summary: Stored mesh and point files, oldest first
+      operationId: listMeshes
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: limit
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 10000
+          minimum: 1
+          description: files per page
+          default: 1000
+          title: Limit
+        description: files per page
+      - name: offset
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 2147483647
+          minimum: 0
+          description: files to skip
+          default: 0
+          title: Offset
+        description: files to skip
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/MeshList'
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: limit or offset is out of range.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+  /v1/meshes/{mesh_id}:
+    get:
+      tags:
+      - meshes
+      summary: 'A stored file''s record: format, points, size'
+      operationId: fetchMesh
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: mesh_id
+        in: path
+        required: true
+        schema:
+          type: string
+          minLength: 64
+          maxLength: 64
+          pattern: ^[0-9a-f]{64}$
+          description: 'the file''s id: the SHA-256 of its bytes, as POST /v1/meshes answered it'
+          title: Mesh Id
+        description: 'the file''s id: the SHA-256 of its bytes, as POST /v1/meshes answered it'
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/StoredMesh'
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No stored file with that id (never uploaded, or deleted).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: 'mesh_id is not a mesh id (the SHA-256 of the file: 64 lower-case hex digits).'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+    head:
+      tags:
+      - meshes
+      summary: Whether the service has a file (200) or not (404), without a body
+      operationId: checkMesh
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: mesh_id
+        in: path
+        required: true
+        schema:
+          type: string
+          minLength: 64
+          maxLength: 64
+          pattern: ^[0-9a-f]{64}$
+          description: 'the file''s id: the SHA-256 of its bytes, as POST /v1/meshes answered it'
+          title: Mesh Id
+        description: 'the file''s id: the SHA-256 of its bytes, as POST /v1/meshes answered it'
+      responses:
+        '200':
+          description: The file is stored (a client need not upload it).
+          headers:
+            X-Isomarch-Vertices:
+              description: points the file holds
+              schema:
+                type: integer
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No stored file with that id (never uploaded, or deleted).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: 'mesh_id is not a mesh id (the SHA-256 of the file: 64 lower-case hex digits).'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+    delete:
+      tags:
+      - meshes
+      summary: Remove a stored file no unfinished job names
+      operationId: deleteMesh
+      security:
+      - bearerAuth: []
+      parameters:
+      - name: mesh_id
+        in: path
+        required: true
+        schema:
+          type: string
+          minLength: 64
+          maxLength: 64
+          pattern: ^[0-9a-f]{64}$
+          description: 'the file''s id: the SHA-256 of its bytes, as POST /v1/meshes answered it'
+          title: Mesh Id
+        description: 'the file''s id: the SHA-256 of its bytes, as POST /v1/meshes answered it'
+      responses:
+        '204':
+          description: The file is removed.
+        '401':
+          description: The service has a token and the request does not carry it.
+          headers:
+            WWW-Authenticate:
+              description: Bearer
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '404':
+          description: No stored file with that id (never uploaded, or deleted).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '409':
+          description: A job that is not finished (queued or running) names the file; the message lists
+            them. Cancel or delete them, or wait for them to finish. A finished job that named it keeps
+            its frames, but its retry is refused until the file is uploaded again.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '422':
+          description: 'mesh_id is not a mesh id (the SHA-256 of the file: 64 lower-case hex digits).'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '500':
+          description: An unexpected error; the body carries only the request id.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+        '507':
+          description: 'Insufficient Storage: the storage root''s disk is full; nothing was stored or
+            removed. Try again after Retry-After seconds.'
           headers:
             Retry-After:
               description: seconds to wait before trying again
@@ -1711,6 +2097,11 @@ components:
         frame_count:
           type: integer
           title: Frame Count
+        first_frame:
+          type: integer
+          title: First Frame
+          description: 'the number of the first frame (the document''s first_frame): the frames are first_frame
+            ... first_frame + frame_count - 1'
         counts:
           $ref: '#/components/schemas/FrameCounts'
         progress:
@@ -1745,6 +2136,7 @@ components:
       - state
       - cancel_requested
       - frame_count
+      - first_frame
       - counts
       - progress
       - eta_s
@@ -1775,9 +2167,16 @@ components:
 
         with a 422 limit_exceeded naming that setting. Moving the camera costs a few hundred bytes
 
-        a frame; a frame that replaces the vertices costs the mesh. Only the patches are stored,
+        a frame; a frame that replaces the vertices costs the mesh, a frame that names a stored
 
-        each frame''s scene is built when it is rendered.
+        file (``"mesh": {"file": "<id>"}``) a few hundred bytes whatever the file holds. Only the
+
+        patches are stored, each frame''s scene is built when it is rendered.
+
+
+        ``first_frame`` numbers the frames: the patch at index k is frame number first_frame + k
+
+        in every URL, resource, event and EXR header of the job (see the module docstring).
 
 
         A job has ''frames'' (at least one patch), ''animate'', or both; with both, ''frames'' has animate.count
@@ -1796,6 +2195,15 @@ components:
           minimum: -100
           title: Priority
           type: integer
+        first_frame:
+          default: 0
+          description: 'the number of the first frame (studios start at 1001): frame k of the document
+            is number first_frame + k, in the frame URLs (/v1/jobs/{id}/frames/{number}), the job''s frames,
+            the events and the EXR header; errors still name the document''s path (frames.<k>...)'
+          maximum: 10000000
+          minimum: -1000000
+          title: First Frame
+          type: integer
         scene:
           additionalProperties: true
           description: the scene every frame starts from
@@ -1811,8 +2219,11 @@ components:
             minItems: 1
           - type: 'null'
           default: null
-          description: one JSON merge patch (RFC 7396) of the scene per frame; {} renders it as is (at
-            most max_job_frames of them; each counts against max_job_expanded_bytes)
+          description: 'one JSON merge patch (RFC 7396) of the scene per frame; {} renders it as is (at
+            most max_job_frames of them; each counts against max_job_expanded_bytes). A mesh section (here
+            or in the scene) may name a stored file instead of vertices, {"mesh": {"file": "<id>"}} with
+            the id POST /v1/meshes gave: its points replace mesh.vertices, its per-point radius and strength
+            the single numbers; an id that is not stored is a 422 at frames.<k>.mesh.file'
           title: Frames
         animate:
           anyOf:
@@ -1839,7 +2250,8 @@ components:
         frame:
           type: integer
           title: Frame
-          description: the frame number (0-based index in the job document)
+          description: 'the frame number: the job''s first_frame plus the frame''s index in the job document
+            (0, 1, ... by default; 1001, 1002, ... with first_frame 1001); its URL is /v1/jobs/{job_id}/frames/{frame}'
         state:
           $ref: '#/components/schemas/FrameState'
         attempts:
@@ -1999,6 +2411,11 @@ components:
         frame_count:
           type: integer
           title: Frame Count
+        first_frame:
+          type: integer
+          title: First Frame
+          description: 'the number of the first frame (the document''s first_frame): the frames are first_frame
+            ... first_frame + frame_count - 1'
         counts:
           $ref: '#/components/schemas/FrameCounts'
         progress:
@@ -2024,6 +2441,7 @@ components:
       - state
       - cancel_requested
       - frame_count
+      - first_frame
       - counts
       - progress
       - eta_s
@@ -2110,6 +2528,10 @@ components:
         max_scene_bytes:
           type: integer
           title: Max Scene Bytes
+        max_mesh_upload_bytes:
+          type: integer
+          title: Max Mesh Upload Bytes
+          description: size of one file for POST /v1/meshes
       additionalProperties: false
       type: object
       required:
@@ -2120,6 +2542,7 @@ components:
       - max_mesh_file_bytes
       - max_body_bytes
       - max_scene_bytes
+      - max_mesh_upload_bytes
       title: Limits
       description: The limits this service enforces before a render is queued.
     MarchSettings:
@@ -2193,6 +2616,27 @@ components:
       - radius
       title: Mesh
       type: object
+    MeshList:
+      properties:
+        meshes:
+          items:
+            $ref: '#/components/schemas/StoredMesh'
+          type: array
+          title: Meshes
+        limit:
+          type: integer
+          title: Limit
+        offset:
+          type: integer
+          title: Offset
+      additionalProperties: false
+      type: object
+      required:
+      - meshes
+      - limit
+      - offset
+      title: MeshList
+      description: Stored files, oldest first.
     Noise:
       additionalProperties: false
       description: fBm of Perlin's improved noise multiplied into the density (FIELD.md section 3).
@@ -2452,6 +2896,60 @@ components:
           type: integer
       title: SegmentSettings
       type: object
+    StoredMesh:
+      properties:
+        id:
+          type: string
+          title: Id
+          description: 'the SHA-256 of the file''s bytes (64 lower-case hex digits): what a job frame''s
+            mesh.file names'
+        format:
+          type: string
+          enum:
+          - obj
+          - ply
+          - npy
+          - npz
+          title: Format
+          description: the file's format, from its contents
+        vertices:
+          type: integer
+          title: Vertices
+          description: points the file holds
+        bytes:
+          type: integer
+          title: Bytes
+          description: size of the file
+        created:
+          type: number
+          title: Created
+          description: when it was first stored (Unix seconds)
+        attributes:
+          items:
+            type: string
+            enum:
+            - radius
+            - strength
+          type: array
+          title: Attributes
+          description: per-point attributes the file carries; they replace the single numbers of a frame's
+            mesh section (a per-vertex list there as well is refused)
+        href:
+          type: string
+          title: Href
+          description: its URL, /v1/meshes/{id}
+      additionalProperties: false
+      type: object
+      required:
+      - id
+      - format
+      - vertices
+      - bytes
+      - created
+      - attributes
+      - href
+      title: StoredMesh
+      description: A stored mesh or point file.
     Track:
       additionalProperties: false
       description: 'One animated value: ``path`` moves linearly from ``from`` (first frame) to ``to``

@@ -21,7 +21,7 @@ from typing import Any
 import anyio
 from fastapi import FastAPI
 
-from .api import devices, health, jobs, metrics, render, ui
+from .api import devices, health, jobs, meshes, metrics, render, ui
 from .api.deps import Service
 from .api.errors import CatchAllMiddleware, install_handlers
 from .api.observe import HealthStatusMiddleware, Metrics, ObserveMiddleware
@@ -155,7 +155,7 @@ def create_app(
     app.state.metrics = m
     app.state.token = settings.token.get_secret_value() if settings.token else None
     install_handlers(app)
-    for module in (render, jobs, health, devices, metrics):
+    for module in (render, jobs, meshes, health, devices, metrics):
         app.include_router(module.router)
     ui.install(app)  # the job page at /ui and the API docs at /docs, from package files
     install_openapi(app)

@@ -140,6 +140,11 @@ class Settings(BaseSettings):
         default=16 * 1024 * 1024,
         description="size of the scene document: a JSON body, or the scene part of a multipart",
     )
+    max_mesh_upload_bytes: PositiveInt = Field(
+        default=256 * 1024 * 1024,
+        description="size of one mesh or point file stored with POST /v1/meshes (a particle "
+        "cache a job's frames name); beyond it: 413",
+    )
 
     # -- jobs (animations)
     data_dir: Path = Field(
@@ -253,4 +258,5 @@ class Settings(BaseSettings):
             "max_mesh_file_bytes": self.max_mesh_file_bytes,
             "max_body_bytes": self.max_body_bytes,
             "max_scene_bytes": self.max_scene_bytes,
+            "max_mesh_upload_bytes": self.max_mesh_upload_bytes,
         }

@@ -6,6 +6,14 @@ before anything is queued, and answers 201 with the job. The job manager owns ev
 change; these routes only read it and ask it for things, always from a worker thread (the store
 is SQLite), so the event loop never blocks.
 
+Frames are named by their number, ``first_frame + k`` for the patch at index ``k`` of the
+document (``first_frame`` 0 by default; studios use 1001): ``/v1/jobs/{id}/frames/1001`` is the
+first frame of such a job, and the job resource, the events and the EXR header say 1001 too.
+Only an error about the document names the index, as its path (``frames.0.camera.width``;
+the message says ``frame 1001: ``). A frame may name a stored mesh file (``"mesh": {"file":
+"<id>"}``, POST /v1/meshes): submission checks that it is stored and records it with the job,
+and the worker reads its points when it renders the frame.
+
 Two streams follow a job until it is terminal: ``GET /v1/jobs/{id}/frames`` (multipart/mixed,
 one EXR per part, then a JSON part that says how the job ended) and ``GET /v1/jobs/{id}/events``
 (Server-Sent Events of the job's event log, resumable with Last-Event-ID). Both wait for news
@@ -40,17 +48,28 @@ from ..jobs.manager import (
     JobConflict,
     JobNotFound,
     JobView,
+    MeshesGone,
     frame_spec,
 )
-from ..jobs.model import FrameChecker, FrameInvalid, JobDocument, WorkLimit
+from ..jobs.meshstore import MeshMissing
+from ..jobs.model import (
+    CheckedFrame,
+    FrameChecker,
+    FrameFileInvalid,
+    FrameInvalid,
+    JobDocument,
+    WorkLimit,
+)
 from ..jobs.states import FrameState, JobState
-from ..render.exr import decode_exr
 from ..render.estimate import Estimate, estimate
+from ..render.exr import decode_exr
+from ..render.lattice import LADDER_STEPS
 from ..render.prep import UnrenderableScene
 from ..render.preview import PNG_MEDIA_TYPE, png_preview
+from ..render.spec import BRICK
+from .admission import check_cheap_limits, check_cost_limits
 from .deps import Service, ServiceDep
 from .errors import ApiError, unrenderable_error, validation_api_error
-from .admission import check_cheap_limits, check_cost_limits
 from .render import (
     EXR_MEDIA_TYPE,
     SIZE_PARAMETER,
@@ -164,10 +183,14 @@ SUBMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
     422: error_doc(
         "The document (or the Idempotency-Key) is invalid, or one frame's scene is invalid or "
         "over a render limit. For a "
-        "frame, field is 'frames.<k>.<field of the scene>' (e.g. frames.17.camera.width) and "
-        "the message starts with 'frame <k>: '; more frames than max_job_frames, or frames "
-        "whose check takes more than max_job_expanded_bytes of work (see JobDocument), are "
-        "refused with code limit_exceeded, that limit and setting."
+        "frame, field is 'frames.<k>.<field of the scene>' (k its index in the document, e.g. "
+        "frames.17.camera.width) and the message starts with 'frame <n>: ' (n its number, "
+        "first_frame + k); a stored mesh file that is not stored (or was deleted meanwhile) "
+        "is refused at frames.<k>.mesh.file (scene.mesh.file when the scene names it); more "
+        "frames than max_job_frames, or frames whose check takes more than "
+        "max_job_expanded_bytes of work (see JobDocument), are refused with code "
+        "limit_exceeded, that limit and setting. A track whose path names no scene member is "
+        "refused at animate.tracks.<i>.path."
     ),
     500: _500,
     507: _507,
@@ -273,7 +296,10 @@ RETRY_RESPONSES: dict[int | str, dict[str, Any]] = {
     202: {"model": Job, "description": "Every failed and canceled frame is queued again."},
     401: _401,
     404: _404_JOB,
-    409: error_doc("The job has no failed or canceled frame to retry."),
+    409: error_doc(
+        "The job has no failed or canceled frame to retry, or a stored mesh file it names was "
+        "deleted since it finished (field mesh.file; upload it again first)."
+    ),
     422: _422_ID,
     500: _500,
     507: _507,
@@ -333,6 +359,7 @@ def _summary_fields(v: JobView, now: float) -> dict[str, Any]:
         counts=FrameCounts(**{s.value: int(v.counts.get(s.value, 0)) for s in FrameState}),
         progress=v.progress,
         eta_s=v.eta_s,
+        first_frame=v.first_frame,
         timings=JobTimings(
             created_at=v.created_at,
             started_at=v.started_at,
@@ -429,18 +456,72 @@ async def _read_document(request: Request, svc: Service) -> bytes:
     return await read_limited_body(request, limit, "the job document", "max_body_bytes")
 
 
-def _in_frame(k: int, err: ApiError) -> ApiError:
-    """``err`` of frame ``k``'s scene, said so in its field and message."""
+def _in_frame(k: int, err: ApiError, number: int | None = None) -> ApiError:
+    """``err`` of the scene of the frame at index ``k`` (number ``number``), said so in its
+    field (the document's path) and message (the frame's number)."""
     body = err.body
     body.field = f"frames.{k}.{body.field}" if body.field else f"frames.{k}"
-    body.message = f"frame {k}: {body.message}"
+    body.message = f"frame {k if number is None else number}: {body.message}"
     return err
 
 
 def _frame_invalid(exc: FrameInvalid) -> ApiError:
     err = validation_api_error(exc.error, prefix=f"frames.{exc.frame}")
-    err.body.message = f"frame {exc.frame}: {err.body.message}"
+    err.body.message = f"frame {exc.number}: {err.body.message}"
     return err
+
+
+def _file_invalid(exc: FrameFileInvalid) -> ApiError:
+    return ApiError(
+        422, "validation_error", f"frame {exc.number}: {exc.message}", field=exc.field
+    )
+
+
+def file_grid_cells_bound(resolution: int) -> int:
+    """The most dense grid cells any points give at ``resolution``: what the grid-cell limit
+    of a frame whose mesh is a stored file is checked against, since its points are not read
+    at submission. The cell edge is a rung of the lattice's ladder no more than 2^(1/4) below
+    longest / resolution, the origin is snapped down by less than a brick, and the cells are
+    whole bricks (render/lattice.py), so no axis has more than this many cells."""
+    per_axis = math.ceil(resolution * 2 ** (1 / LADDER_STEPS) * (1 + 1e-6)) + BRICK + 1
+    per_axis = math.ceil(per_axis / BRICK) * BRICK
+    return per_axis**3
+
+
+def _check_file_frame(checked: CheckedFrame, svc: Service) -> None:
+    """The limits a frame that names a stored file is held to at submission: the file's
+    point count (from its record) and, for the grid method, the grid-cell bound that holds for
+    any points (:func:`file_grid_cells_bound`). What depends on where the points are (the
+    noise's finest octave across the surface's box) is checked when the frame renders."""
+    info = checked.file
+    assert info is not None
+    s = svc.settings
+    if info.vertices > s.max_vertices:
+        raise ApiError(
+            422,
+            "limit_exceeded",
+            f"the stored file {info.id} has {info.vertices} points, which is over the limit "
+            f"of {s.max_vertices} (setting max_vertices)",
+            field="mesh.file",
+            limit=s.max_vertices,
+            setting="max_vertices",
+        )
+    scene = checked.scene
+    if scene.render.method == "grid":
+        res = scene.render.grid.resolution
+        cells = file_grid_cells_bound(res)
+        if cells > s.max_grid_cells:
+            raise ApiError(
+                422,
+                "limit_exceeded",
+                f"render.grid.resolution = {res} may give a grid of up to {cells} cells for "
+                "the points of a stored file (they are read only when the frame renders, so "
+                "the bound that holds for any points is checked), which is over the limit of "
+                f"{s.max_grid_cells} (setting max_grid_cells): lower the resolution",
+                field="render.grid.resolution",
+                limit=s.max_grid_cells,
+                setting="max_grid_cells",
+            )
 
 
 #: what the grid-cell estimate is charged per mesh vertex against max_job_expanded_bytes
@@ -460,13 +541,23 @@ def _work_limit(doc: JobDocument, exc: WorkLimit) -> ApiError:
     )
 
 
-def _check_frames(doc: JobDocument, svc: Service) -> list[tuple[str, str]]:
+def _check_frames(
+    doc: JobDocument, svc: Service
+) -> tuple[list[tuple[str, str]], dict[str, str]]:
     """Every frame through the gates of POST /v1/render (runs on a worker thread), one frame
-    at a time; each frame's ``(patch JSON, spec)``, what the job store keeps. The scene is
+    at a time; each frame's ``(patch JSON, spec)``, what the job store keeps, and the stored
+    mesh files the frames name (id -> the document path of its first use). The scene is
     validated once and each patch against it (model.FrameChecker), so the work and memory of
     a submission grow with its patches, not with frames x scene, and are bounded by
-    max_job_expanded_bytes."""
-    checker = FrameChecker(doc.scene, budget=svc.settings.max_job_expanded_bytes)
+    max_job_expanded_bytes. A frame that names a stored file costs its record, never its
+    points (_check_file_frame)."""
+    checker = FrameChecker(
+        doc.scene,
+        budget=svc.settings.max_job_expanded_bytes,
+        files=svc.jobs.meshes.info,
+        first_frame=doc.first_frame,
+    )
+    meshes: dict[str, str] = {}
     # The grid-cell count depends on the mesh, the field and the render settings, never on
     # the camera: frames that differ only in their camera (most animations) share one estimate.
     estimates: dict[tuple[str, str, str], Estimate] = {}
@@ -477,6 +568,12 @@ def _check_frames(doc: JobDocument, svc: Service) -> list[tuple[str, str]]:
             scene = checked.scene
             try:
                 check_cheap_limits(scene, svc)
+                if checked.file is not None:
+                    _check_file_frame(checked, svc)
+                    where = f"frames.{k}.mesh.file" if _names_file(patch) else "scene.mesh.file"
+                    meshes.setdefault(checked.file.id, where)
+                    out.append((checked.patch, frame_spec(scene)))
+                    continue
                 est = estimates.get(checked.cost_key)
                 if est is None:
                     checker.charge(ESTIMATE_BYTES_PER_VERTEX * len(scene.mesh.vertices), k)
@@ -485,15 +582,22 @@ def _check_frames(doc: JobDocument, svc: Service) -> list[tuple[str, str]]:
                         estimates.pop(next(iter(estimates)))
                 check_cost_limits(scene, est, svc)
             except ApiError as err:
-                raise _in_frame(k, err) from None
+                raise _in_frame(k, err, checked.number) from None
             except UnrenderableScene as exc:  # what the render route's handler answers
-                raise _in_frame(k, unrenderable_error(exc)) from None
+                raise _in_frame(k, unrenderable_error(exc), checked.number) from None
             out.append((checked.patch, frame_spec(scene)))
     except FrameInvalid as exc:
         raise _frame_invalid(exc) from None
+    except FrameFileInvalid as exc:
+        raise _file_invalid(exc) from None
     except WorkLimit as exc:
         raise _work_limit(doc, exc) from None
-    return out
+    return out, meshes
+
+
+def _names_file(patch: dict[str, Any]) -> bool:
+    mesh = patch.get("mesh")
+    return isinstance(mesh, dict) and "file" in mesh
 
 
 def _frame_limit(doc: JobDocument, svc: Service) -> None:
@@ -544,11 +648,19 @@ async def submit_job(
     except ValidationError as exc:
         raise validation_api_error(exc) from None
     _frame_limit(doc, svc)
-    frames = await anyio.to_thread.run_sync(_check_frames, doc, svc)
+    frames, meshes = await anyio.to_thread.run_sync(_check_frames, doc, svc)
     try:
         view, created = await anyio.to_thread.run_sync(
-            lambda: svc.jobs.submit(doc, idempotency_key, frames=frames)
+            lambda: svc.jobs.submit(doc, idempotency_key, frames=frames, meshes=list(meshes))
         )
+    except MeshMissing as exc:  # deleted between the check and the submission
+        raise ApiError(
+            422,
+            "validation_error",
+            f"no stored mesh file {exc.mesh_id} (it was deleted while the job was checked): "
+            "upload it again with POST /v1/meshes",
+            field=meshes.get(exc.mesh_id, "mesh.file"),
+        ) from None
     except JobConflict as exc:
         raise ApiError(
             409,
@@ -648,20 +760,27 @@ def _not_ready(job_id: str, exc: FrameNotReady, view: JobView) -> ApiError:
 )
 async def fetch_job_frame(
     job_id: JobId,
-    frame: Annotated[int, Path(description="the frame number, from 0")],
+    frame: Annotated[
+        int,
+        Path(
+            description="the frame number: the job's first_frame plus the frame's index in "
+            "the document (from 0 by default; /frames/1001 is the first frame of a job with "
+            "first_frame 1001)"
+        ),
+    ],
     request: Request,
     svc: ServiceDep,
     if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
 ) -> Response:
     view = await _get(svc, job_id, frames=False)
+    first, last = view.first_frame, view.first_frame + view.frame_count - 1
     missing = ApiError(
         404,
         "not_found",
-        f"job {job_id!r} has no frame {frame} (it has "
-        f"{view.frame_count}: 0 to {view.frame_count - 1})",
+        f"job {job_id!r} has no frame {frame} (it has {view.frame_count}: {first} to {last})",
         field="frame",
     )
-    if not 0 <= frame < view.frame_count:
+    if not first <= frame <= last:
         raise missing
     accept = request.headers.get("accept")
     media_type = negotiate_image(accept)  # the EXR, or a PNG preview (as POST /v1/render)
@@ -921,6 +1040,8 @@ async def retry_job(job_id: JobId, svc: ServiceDep) -> Job:
         return job_resource(await _call(svc.jobs.retry, job_id))
     except JobNotFound:
         raise _not_found(job_id) from None
+    except MeshesGone as exc:
+        raise ApiError(409, "conflict", str(exc), field="mesh.file") from None
     except JobConflict:
         raise ApiError(
             409, "conflict", f"job {job_id!r} has no failed or canceled frame to retry"

@@ -79,6 +79,7 @@ class Limits(_Body):
     max_mesh_file_bytes: int
     max_body_bytes: int
     max_scene_bytes: int
+    max_mesh_upload_bytes: int = Field(description="size of one file for POST /v1/meshes")
 
 
 class QueueState(_Body):
@@ -210,7 +211,11 @@ class JobLinks(_Body):
 class JobFrame(_Body):
     """One frame of a job."""
 
-    frame: int = Field(description="the frame number (0-based index in the job document)")
+    frame: int = Field(
+        description="the frame number: the job's first_frame plus the frame's index in the job "
+        "document (0, 1, ... by default; 1001, 1002, ... with first_frame 1001); its URL is "
+        "/v1/jobs/{job_id}/frames/{frame}"
+    )
     state: FrameState
     attempts: int = Field(description="times the frame was started (a restart counts)")
     failures: int = Field(description="failed tries since the last retry")
@@ -239,6 +244,10 @@ class JobSummary(_Body):
     state: JobState
     cancel_requested: bool
     frame_count: int
+    first_frame: int = Field(
+        description="the number of the first frame (the document's first_frame): the frames "
+        "are first_frame ... first_frame + frame_count - 1"
+    )
     counts: FrameCounts
     progress: float = Field(description="done frames / frame_count, from 0 to 1")
     eta_s: float | None = Field(

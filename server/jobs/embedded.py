@@ -34,6 +34,7 @@ from .backend import (
     TaskCancelled,
     run_task,
 )
+from .meshstore import with_mesh_file
 
 log = logging.getLogger("isomarch.jobs")
 
@@ -157,7 +158,9 @@ class LocalBackend:
         try:
             report("started")
             try:
-                stats = run_task(renderer, task, self.storage_root, cancel)
+                # a frame that names a stored mesh file reads it now, on its worker
+                ready = with_mesh_file(task, self.storage_root)
+                stats = run_task(renderer, ready, self.storage_root, cancel)
             except self.cancelled:
                 if revoked.is_set() or not self._shutdown.is_set():
                     report("canceled")

@@ -65,6 +65,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from .backend import FrameReport, FrameTask, RendererLike, Report, run_task
+from .meshstore import with_mesh_file
 
 log = logging.getLogger(__name__)
 
@@ -881,7 +882,8 @@ def render_frame(task_json: str, lease_s: float = 15.0, queue: str = DEFAULT_QUE
     try:
         stats = run_task(
             ctx.renderer,
-            task,
+            # a stored mesh file is read here, from the storage root every worker shares
+            with_mesh_file(task, ctx.storage_root),
             ctx.storage_root,
             _cancel_hook(conn, cancel_key, ctx.cancel_poll_s),
         )

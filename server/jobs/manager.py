@@ -12,7 +12,12 @@ Each task handed to the backend has an attempt number, greater than any the fram
 before the retry are all stale); a report is applied only if it is about the frame's current
 attempt, so a worker presumed dead that comes back, or a task revoked too late, changes nothing.
 
-Events (``Event.type``, ``Event.data``):
+Frames are named by their number, ``first_frame + k`` for the document's k-th frame (the
+store's key, the events', the output file's and the EXR header's). A job records the stored
+mesh files its frames name (:mod:`.meshstore`); :meth:`JobManager.delete_mesh` refuses one
+that an unfinished job names, under the lock a submission checks its files under.
+
+Events (``Event.type``, ``Event.data``; ``frame`` is always the frame's number):
 
 - ``job``: ``{"state"}``, whenever the job's derived state changes (first: queued, at
   submission); a finished job's last event is its terminal ``job`` event.
@@ -45,9 +50,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..render.mesh import Points
 from ..render.scene import Scene
 from ..render.spec import KernelSpec
 from .backend import Backend, FrameReport, FrameTask, frame_output
+from .meshstore import MESHES_DIR, MeshInfo, MeshInUse, MeshMissing, MeshStore
 from .model import JobDocument, check_frames, merge_patch
 from .states import (
     TERMINAL,
@@ -84,6 +91,19 @@ class FrameNotReady(Exception):
 class JobConflict(Exception):
     """The request does not apply to the job as it is (retry with nothing failed; an
     Idempotency-Key reused with another document)."""
+
+
+class MeshesGone(JobConflict):
+    """A retry of a job whose stored mesh files (``missing``: their ids) were deleted since
+    it finished: its frames could not render."""
+
+    def __init__(self, job_id: str, missing: list[str]) -> None:
+        super().__init__(
+            f"job {job_id} names stored mesh file(s) that were deleted since it finished: "
+            f"{', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}; upload them again "
+            "(POST /v1/meshes) and retry"
+        )
+        self.missing = missing
 
 
 @dataclass(frozen=True)
@@ -124,6 +144,8 @@ class JobView:
     progress: float  # done frames / frame_count
     eta_s: float | None  # estimated seconds left (None until a frame finished)
     frames: list[FrameView] = field(default_factory=list)
+    #: the number of the first frame: frames are first_frame ... first_frame + frame_count - 1
+    first_frame: int = 0
 
 
 @dataclass(frozen=True)
@@ -170,10 +192,11 @@ class JobManager:
 
     ``store_path`` is the SQLite job store (opened, and created if need be, here, so jobs can
     be submitted and read before :meth:`start`); frames are written under ``storage_root`` at
-    :func:`~.backend.frame_output`. ``clock`` gives the Unix times stored and shown (frozen in
-    tests); waits use the monotonic clock. ``lookahead`` is how many tasks per backend worker
-    may sit dispatched but not started: small, so a job of higher priority submitted later
-    overtakes the queue after at most that many frames.
+    :func:`~.backend.frame_output`, and stored mesh files kept under ``storage_root/meshes``
+    (:attr:`meshes`: the workers read them there). ``clock`` gives the Unix times stored and
+    shown (frozen in tests); waits use the monotonic clock. ``lookahead`` is how many tasks per
+    backend worker may sit dispatched but not started: small, so a job of higher priority
+    submitted later overtakes the queue after at most that many frames.
     """
 
     def __init__(
@@ -199,6 +222,8 @@ class JobManager:
         self.lookahead = lookahead
         self._new_id = new_id or (lambda: uuid.uuid4().hex)
         self._store = JobStore(Path(store_path))
+        #: stored mesh and point files, under the storage root that every worker shares
+        self.meshes = MeshStore(self.storage_root / MESHES_DIR)
         #: the disks' state for GET /v1/health (a full disk, or one under min_free_bytes)
         self.storage = StorageHealth(
             {
@@ -265,13 +290,17 @@ class JobManager:
         idempotency_key: str | None = None,
         *,
         frames: Sequence[tuple[str, str]] | None = None,
+        meshes: Sequence[str] = (),
     ) -> tuple[JobView, bool]:
         """The job, and whether it was created now (False: the key was seen with the same
-        document). Validates every frame first (model.FrameInvalid), unless ``frames`` gives
-        the caller's own check of them: ``(patch JSON, spec)`` per frame, from
-        :func:`model.check_frames` and :func:`frame_spec` (the HTTP layer has them from its
-        gates); JobConflict when the key was used with another document. Only each frame's
-        patch is stored: its scene is built when it is dispatched."""
+        document). Validates every frame first (model.FrameInvalid, model.FrameFileInvalid),
+        unless ``frames`` gives the caller's own check of them: ``(patch JSON, spec)`` per
+        frame, from :func:`model.check_frames` and :func:`frame_spec` (the HTTP layer has them
+        from its gates), with ``meshes`` the stored files they name; JobConflict when the key
+        was used with another document. The stored files are looked at again, under the lock
+        that a deletion of one takes, and recorded with the job (:class:`MeshMissing` if one
+        is gone). Only each frame's patch is stored: its scene is built when it is
+        dispatched."""
         document = doc.model_dump(mode="json", by_alias=True)
         digest = document_hash(document)
         if idempotency_key is not None:
@@ -279,7 +308,9 @@ class JobManager:
             if seen is not None:
                 return seen, False
         if frames is None:
-            frames = [(f.patch, frame_spec(f.scene)) for f in check_frames(doc)]
+            checked = list(check_frames(doc, files=self.meshes.info))
+            frames = [(f.patch, frame_spec(f.scene)) for f in checked]
+            meshes = sorted({f.file.id for f in checked if f.file is not None})
         if len(frames) != doc.frame_count:
             raise ValueError(f"{len(frames)} checked frames for a job of {doc.frame_count}")
         with self._lock:
@@ -287,6 +318,9 @@ class JobManager:
                 seen = self._seen(idempotency_key, digest)  # a submission that raced this one
                 if seen is not None:
                     return seen, False
+            for mesh_id in meshes:
+                if not self.meshes.exists(mesh_id):  # deleted since the frames were checked
+                    raise MeshMissing(mesh_id)
             job_id = self._new_id()
             now = self.clock()
             with self._store.tx():
@@ -299,6 +333,8 @@ class JobManager:
                     doc_hash=digest,
                     document=json.dumps(document, separators=(",", ":")),
                     frames=frames,
+                    first_frame=doc.first_frame,
+                    meshes=meshes,
                 )
                 self._store.add_event(job_id, "job", {"state": JobState.queued.value}, now)
             self._changed.notify_all()
@@ -368,6 +404,9 @@ class JobManager:
             rows = self._store.frames(job_id, (FrameState.failed, FrameState.canceled))
             if not rows:
                 raise JobConflict(f"job {job_id} has no failed or canceled frames to retry")
+            gone = [m for m in self._store.job_meshes(job_id) if not self.meshes.exists(m)]
+            if gone:
+                raise MeshesGone(job_id, gone)
             now = self.clock()
             with self._changing(job):
                 self._store.update_job(job_id, cancel_requested=0)
@@ -398,6 +437,41 @@ class JobManager:
             self._changed.notify_all()
         shutil.rmtree(self._job_dir(job_id), ignore_errors=True)
         log.info("job %s deleted", job_id)
+
+    # ------------------------------------------------------------------ stored mesh files
+    @_writes("the mesh file")
+    def put_mesh(
+        self, mesh_id: str, data: bytes, file_format: str, points: Points
+    ) -> tuple[MeshInfo, bool]:
+        """Stores an uploaded file (already read whole: ``points``) under its SHA-256
+        ``mesh_id``; its record, and whether it is new (:meth:`MeshStore.put`)."""
+        return self.meshes.put(mesh_id, data, file_format, points, now=self.clock())
+
+    def mesh_users(self, mesh_id: str) -> Sequence[str]:
+        """Ids of the jobs that name the stored file and are not finished (queued or
+        running): while there is one, the file may not be deleted."""
+        with self._lock:
+            out = []
+            for job_id in self._store.mesh_jobs(mesh_id):
+                job = self._store.job(job_id)
+                if job is not None and self._state_of(job) not in FINISHED:
+                    out.append(job_id)
+            return out
+
+    @_writes("the mesh file's deletion")
+    def delete_mesh(self, mesh_id: str) -> None:
+        """Removes a stored file: :class:`MeshMissing` if it is not stored, :class:`MeshInUse`
+        while a job that is not finished names it (a submission naming it checks it under the
+        same lock, so none slips in between). A finished job that named it keeps its frames;
+        its retry is refused until the file is uploaded again."""
+        with self._lock:
+            if not self.meshes.exists(mesh_id):
+                raise MeshMissing(mesh_id)
+            users = self.mesh_users(mesh_id)
+            if users:
+                raise MeshInUse(mesh_id, users)
+            self.meshes.remove(mesh_id)
+        log.info("mesh file %s deleted", mesh_id)
 
     # ------------------------------------------------------------------ frames and events
     def frame_totals(self) -> tuple[dict[str, int], int]:
@@ -489,6 +563,7 @@ class JobManager:
             progress=done / job.frame_count if job.frame_count else 0.0,
             eta_s=eta,
             frames=[_frame_view(r) for r in rows],
+            first_frame=job.first_frame,
         )
 
     # ------------------------------------------------------------------ changes

@@ -1,12 +1,28 @@
 """The job document: a scene, and one JSON merge patch (RFC 7396) per frame.
 
-``{"name", "priority", "scene": SCENE, "frames": [PATCH, ...], "animate": {...}}``. Frame ``k``
-(0-based, its index in the expanded list) renders ``merge_patch(SCENE, patch_k)``. ``animate`` is
-the generator pipeline tools asked for: ``count`` frames whose values move linearly along
-``tracks`` (a JSON pointer to a member of the scene model, a ``from`` and a ``to`` value of
-the same shape; a pointer to no such member is refused at the track).
-With both, ``frames`` must have ``count`` entries and each is merged after its track values,
-so a hand-written patch wins over the generator.
+``{"name", "priority", "first_frame", "scene": SCENE, "frames": [PATCH, ...], "animate": {...}}``.
+The patch at index ``k`` of the expanded list renders ``merge_patch(SCENE, patch_k)`` as frame
+number ``first_frame + k``. ``animate`` is the generator pipeline tools asked for: ``count``
+frames whose values move linearly along ``tracks`` (a JSON pointer to a member of the scene
+model, a ``from`` and a ``to`` value of the same shape; a pointer to no such member is refused
+at the track). With both, ``frames`` must have ``count`` entries and each is merged after its
+track values, so a hand-written patch wins over the generator.
+
+Frame numbers. ``first_frame`` (default 0) numbers the frames the way a studio does (1001,
+1002, ...): the number is the frame's name everywhere the service shows one (the URL
+``/v1/jobs/{id}/frames/{number}``, the job resource, the events, the EXR header's
+``isomarch/frame``, the client's ``####``); the index ``k`` appears only where the document
+itself is meant, as the dotted path of an error (``frames.<k>.camera.width``; its message says
+``frame <number>: ``).
+
+Stored files. A mesh section (the scene's, or a frame's patch of it) may name a file stored
+with ``POST /v1/meshes`` instead of listing vertices: ``"mesh": {"file": "<id>", "radius":
+0.05}``, ``<id>`` the SHA-256 the upload answered. The file's points replace ``mesh.vertices``
+and its per-point radius and strength the section's single numbers (the render route's rule
+for a multipart mesh, render.mesh.apply_points); a per-vertex list in the section is checked
+against the file's point count. A submission reads only each file's record (:mod:`.meshstore`:
+that it exists, its point count and attributes), never its points; the frame's points are
+read when it renders, on the worker.
 
 Every frame is validated at submission, one at a time (:class:`FrameChecker`): the scene's
 sections (mesh, field, camera, render) are validated once, and a frame re-validates only the
@@ -25,7 +41,7 @@ import json
 import math
 import typing
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,9 +49,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pydantic_core import PydanticCustomError
 
 from ..render.scene import Scene
+from .meshstore import FILE_KEY, MESH_ID, MeshInfo
 
 #: frames one job may hold (also a service setting, which may only lower it)
 MAX_FRAMES = 100_000
+
+#: the range of first_frame: studio numbering (1001), negative pre-roll allowed
+MIN_FIRST_FRAME = -1_000_000
+MAX_FIRST_FRAME = 10_000_000
 
 #: the work bound of one submission, in bytes of JSON (also a service setting,
 #: max_job_expanded_bytes): every frame's patch once expanded, plus the scene sections that
@@ -231,19 +252,36 @@ class JobDocument(_Model):
     mesh, field and render settings of the frames (their grid-cell estimate) count, in bytes
     of JSON, against max_job_expanded_bytes (64 MiB by default); past it the job is refused
     with a 422 limit_exceeded naming that setting. Moving the camera costs a few hundred bytes
-    a frame; a frame that replaces the vertices costs the mesh. Only the patches are stored,
-    each frame's scene is built when it is rendered."""
+    a frame; a frame that replaces the vertices costs the mesh, a frame that names a stored
+    file (``"mesh": {"file": "<id>"}``) a few hundred bytes whatever the file holds. Only the
+    patches are stored, each frame's scene is built when it is rendered.
+
+    ``first_frame`` numbers the frames: the patch at index k is frame number first_frame + k
+    in every URL, resource, event and EXR header of the job (see the module docstring)."""
 
     name: str = Field(default="job", min_length=1, max_length=200)
     priority: int = Field(
         default=0, ge=-100, le=100, description="higher runs first; ties run in submission order"
+    )
+    first_frame: int = Field(
+        default=0,
+        ge=MIN_FIRST_FRAME,
+        le=MAX_FIRST_FRAME,
+        description="the number of the first frame (studios start at 1001): frame k of the "
+        "document is number first_frame + k, in the frame URLs "
+        "(/v1/jobs/{id}/frames/{number}), the job's frames, the events and the EXR header; "
+        "errors still name the document's path (frames.<k>...)",
     )
     scene: dict[str, Json] = Field(description="the scene every frame starts from")
     frames: list[dict[str, Json]] | None = Field(
         default=None,
         max_length=MAX_FRAMES,
         description="one JSON merge patch (RFC 7396) of the scene per frame; {} renders it as "
-        "is (at most max_job_frames of them; each counts against max_job_expanded_bytes)",
+        "is (at most max_job_frames of them; each counts against max_job_expanded_bytes). A "
+        "mesh section (here or in the scene) may name a stored file instead of vertices, "
+        '{"mesh": {"file": "<id>"}} with the id POST /v1/meshes gave: its points replace '
+        "mesh.vertices, its per-point radius and strength the single numbers; an id that is "
+        "not stored is a 422 at frames.<k>.mesh.file",
     )
     animate: Animate | None = None
 
@@ -304,14 +342,33 @@ def _merge_patches(first: dict[str, Json], second: dict[str, Json]) -> dict[str,
 
 
 class FrameInvalid(ValueError):
-    """Frame ``frame``'s scene does not validate; ``errors`` is pydantic's list."""
+    """The scene of the frame at index ``frame`` (number ``number``) does not validate;
+    ``error`` is pydantic's."""
 
-    def __init__(self, frame: int, error: ValidationError) -> None:
+    def __init__(self, frame: int, error: ValidationError, number: int | None = None) -> None:
         self.frame = frame
+        self.number = frame if number is None else number
         self.error = error
         first = error.errors(include_url=False, include_input=False)[0]
         where = ".".join(str(p) for p in first["loc"])
-        super().__init__(f"frame {frame}: {where}: {first['msg']}")
+        super().__init__(f"frame {self.number}: {where}: {first['msg']}")
+
+
+class FrameFileInvalid(ValueError):
+    """The stored file the frame at index ``frame`` names cannot be used: not an id, not
+    stored, or at odds with the section's per-vertex lists. ``field`` is the document path of
+    the member at fault (``frames.<k>.mesh.file``, or ``scene.mesh.file`` when the scene names
+    it); ``mesh_id`` the file's id where there is one."""
+
+    def __init__(
+        self, frame: int, number: int, field: str, message: str, mesh_id: str | None = None
+    ) -> None:
+        self.frame = frame
+        self.number = number
+        self.field = field
+        self.message = message
+        self.mesh_id = mesh_id
+        super().__init__(f"frame {number}: {field}: {message}")
 
 
 class WorkLimit(ValueError):
@@ -342,6 +399,12 @@ class CheckedFrame:
     #: which mesh, field and render settings the frame has ('base' for the job scene's own):
     #: frames with the same key have the same grid-cell estimate
     cost_key: tuple[str, str, str]
+    #: the stored file the frame's mesh names, if any: then ``scene.mesh`` is a one-vertex
+    #: stand-in (the section's other members checked), and the file's record says how many
+    #: points the frame has
+    file: MeshInfo | None = None
+    #: the frame's number (first_frame + its index)
+    number: int = -1
 
 
 #: the scene's sections, each validated on its own (Scene has no validator across them)
@@ -352,6 +415,7 @@ _DEFAULTS: dict[str, Any] = {
     name: info.default for name, info in Scene.model_fields.items() if not info.is_required()
 }
 _BAD: Any = object()  # a section that does not validate: the frame's error comes from a full check
+_FILE: Any = object()  # the scene's mesh names a stored file: each frame checks it (cheaply)
 #: validated sections kept for frames that repeat one (texts longer than this are not kept)
 _CACHE_ENTRIES = 64
 _CACHE_TEXT = 64 * 1024
@@ -384,16 +448,34 @@ class FrameChecker:
     verdict as validating the frame's whole scene: a frame that fails is validated whole, for
     the error of the whole scene). A patch that changes the mesh's radius or strength but not
     its vertices does not re-read the vertices. :meth:`charge` counts the work against
-    ``budget`` (:class:`WorkLimit` past it)."""
+    ``budget`` (:class:`WorkLimit` past it).
 
-    def __init__(self, scene: dict[str, Json], *, budget: int = MAX_EXPANDED_BYTES) -> None:
+    A mesh section that names a stored file (``mesh.file``) is checked against the file's
+    record from ``files`` (an id -> :class:`~.meshstore.MeshInfo` or None lookup; without it
+    every such frame is refused): the file must be stored, a per-vertex list must have one
+    value per point of the file, and the section's other members are validated with a
+    one-vertex stand-in for the points (:class:`FrameFileInvalid` for a file at fault). No
+    file's points are read. ``first_frame`` numbers the frames in the errors' messages."""
+
+    def __init__(
+        self,
+        scene: dict[str, Json],
+        *,
+        budget: int = MAX_EXPANDED_BYTES,
+        files: Callable[[str], MeshInfo | None] | None = None,
+        first_frame: int = 0,
+    ) -> None:
         self.scene = scene
         self.budget = budget
         self.spent = 0
+        self.files = files
+        self.first_frame = first_frame
         self._extra = set(scene) - set(_SECTIONS)
         self._base: dict[str, Any] = {}
         for name, model in _SECTIONS.items():
-            if name in scene:
+            if name == "mesh" and isinstance(scene.get("mesh"), dict) and FILE_KEY in scene["mesh"]:
+                self._base[name] = _FILE
+            elif name in scene:
                 try:
                     self._base[name] = model.model_validate_json(
                         json.dumps(scene[name]), strict=True
@@ -412,7 +494,7 @@ class FrameChecker:
 
     def check(self, k: int, patch: dict[str, Json]) -> CheckedFrame:
         """Frame ``k`` of patch ``patch``: :class:`FrameInvalid` if its scene does not
-        validate."""
+        validate, :class:`FrameFileInvalid` if the stored file it names cannot be used."""
         text = json.dumps(patch, separators=(",", ":"))
         self.charge(len(text), k)
         deleted = {key for key, value in patch.items() if value is None}
@@ -421,9 +503,11 @@ class FrameChecker:
             return self._whole(k, patch, text)
         sections: dict[str, Any] = {}
         keys: dict[str, str] = {}
+        file: MeshInfo | None = None
         for name in _SECTIONS:
-            if name in patch:
-                value, key = self._section(k, name, patch[name])
+            if name in patch or self._base[name] is _FILE:
+                value, key, info = self._section(k, name, patch.get(name, {}))
+                file = file or info
             else:
                 value, key = self._base[name], "base"
             if value is _BAD:
@@ -431,16 +515,92 @@ class FrameChecker:
             sections[name] = value
             keys[name] = key
         scene = Scene.model_construct(**sections)
-        return CheckedFrame(k, text, scene, (keys["mesh"], keys["field"], keys["render"]))
+        return CheckedFrame(
+            k,
+            text,
+            scene,
+            (keys["mesh"], keys["field"], keys["render"]),
+            file,
+            self.first_frame + k,
+        )
 
-    def _section(self, k: int, name: str, change: Json) -> tuple[Any, str]:
+    def _file_stub(
+        self, k: int, merged: dict[str, Json], change: Json
+    ) -> tuple[dict[str, Json], MeshInfo]:
+        """The stand-in of a mesh section that names a stored file: the section without the
+        file and its vertices, one vertex (or one per point, where a per-vertex list must be
+        checked), and a valid number for each attribute the file carries (the file's values,
+        checked at upload, replace it when the frame renders)."""
+        number = self.first_frame + k
+        given = change if isinstance(change, dict) else {}
+
+        def where(member: str) -> str:
+            return f"frames.{k}.mesh.{member}" if member in given else f"scene.mesh.{member}"
+
+        ref = merged.get(FILE_KEY)
+        if not isinstance(ref, str) or not MESH_ID.match(ref):
+            raise FrameFileInvalid(
+                k,
+                number,
+                where(FILE_KEY),
+                "mesh.file must name a stored file by its id: the SHA-256 (64 lower-case hex "
+                "digits) that POST /v1/meshes answered",
+            )
+        info = self.files(ref) if self.files is not None else None
+        if info is None:
+            raise FrameFileInvalid(
+                k,
+                number,
+                where(FILE_KEY),
+                f"no stored mesh file {ref}: upload it first with POST /v1/meshes (HEAD "
+                "/v1/meshes/{id} says whether the service has it)",
+                ref,
+            )
+        stub = {key: v for key, v in merged.items() if key not in (FILE_KEY, "vertices")}
+        n = 1
+        for attr in ("radius", "strength"):
+            value = stub.get(attr)
+            if isinstance(value, list):
+                if getattr(info, attr):
+                    raise FrameFileInvalid(
+                        k,
+                        number,
+                        where(attr),
+                        f"mesh.{attr} is a per-vertex list and the stored file {ref} has a "
+                        f"per-point {attr}; give per-point values in one place only (a single "
+                        "number is replaced by the file's values)",
+                        ref,
+                    )
+                if len(value) != info.vertices:
+                    raise FrameFileInvalid(
+                        k,
+                        number,
+                        where(attr),
+                        f"mesh.{attr} has {len(value)} values but the stored file {ref} has "
+                        f"{info.vertices} points; give one number or one per point",
+                        ref,
+                    )
+                n = info.vertices
+            elif getattr(info, attr):
+                stub[attr] = 1.0
+        stub["vertices"] = [[0.0, 0.0, 0.0]] * n
+        return stub, info
+
+    def _section(self, k: int, name: str, change: Json) -> tuple[Any, str, MeshInfo | None]:
         if change is None:  # the patch deletes the section
-            return _DEFAULTS.get(name, _BAD), "default"
+            return _DEFAULTS.get(name, _BAD), "default", None
         base = self._base[name]
         merged = _overlay(self.scene.get(name), change)
+        info: MeshInfo | None = None
+        prefix = ""
+        if name == "mesh" and isinstance(merged, dict) and FILE_KEY in merged:
+            merged, info = self._file_stub(k, merged, change)
+            prefix = f"file:{info.id}:"
         stub = (
-            name == "mesh"
+            info is None
+            and name == "mesh"
             and base is not _BAD
+            and base is not _FILE
             and isinstance(change, dict)
             and "vertices" not in change
             and isinstance(merged, dict)
@@ -452,40 +612,52 @@ class FrameChecker:
             merged = {**merged, "vertices": [list(base.vertices[0])]}
         text = json.dumps(merged)
         self.charge(len(text), k)
-        key = ("stub:" if stub else "") + _digest(text)
-        cached = self._cache.get((name, key))
+        digest = ("stub:" if stub else "") + _digest(text)
+        key = prefix + digest
+        cached = self._cache.get((name, digest))
         if cached is not None:
-            self._cache.move_to_end((name, key))
-            return cached, key
+            self._cache.move_to_end((name, digest))
+            return cached, key, info
         try:
             value = _SECTIONS[name].model_validate_json(text, strict=True)
         except ValidationError:
-            return _BAD, key
+            return _BAD, key, info
         if stub:
             value = base.model_copy(update={"radius": value.radius, "strength": value.strength})
         if len(text) <= _CACHE_TEXT:
-            self._cache[(name, key)] = value
+            self._cache[(name, digest)] = value
             while len(self._cache) > _CACHE_ENTRIES:
                 self._cache.popitem(last=False)
-        return value, key
+        return value, key, info
 
     def _whole(self, k: int, patch: dict[str, Json], text: str) -> CheckedFrame:
         """The frame's whole scene, validated whole (a frame found bad: its error)."""
-        doc = json.dumps(merge_patch(self.scene, patch))
+        merged = merge_patch(self.scene, patch)
+        info: MeshInfo | None = None
+        mesh = merged.get("mesh")
+        if isinstance(mesh, dict) and FILE_KEY in mesh:
+            merged["mesh"], info = self._file_stub(k, mesh, patch.get("mesh"))
+        doc = json.dumps(merged)
         self.charge(len(doc), k)
         try:
             scene = Scene.model_validate_json(doc, strict=True)
         except ValidationError as exc:
-            raise FrameInvalid(k, exc) from None
+            raise FrameInvalid(k, exc, self.first_frame + k) from None
         key = "whole:" + _digest(doc)
-        return CheckedFrame(k, text, scene, (key, key, key))
+        return CheckedFrame(k, text, scene, (key, key, key), info, self.first_frame + k)
 
 
-def check_frames(doc: JobDocument, *, budget: int = MAX_EXPANDED_BYTES) -> Iterator[CheckedFrame]:
-    """Every frame of ``doc``, validated, in order (:class:`FrameChecker`); raises
-    :class:`FrameInvalid` at the first bad one, :class:`WorkLimit` when the work runs over
-    ``budget``. A generator: one frame's patch and scene at a time."""
-    checker = FrameChecker(doc.scene, budget=budget)
+def check_frames(
+    doc: JobDocument,
+    *,
+    budget: int = MAX_EXPANDED_BYTES,
+    files: Callable[[str], MeshInfo | None] | None = None,
+) -> Iterator[CheckedFrame]:
+    """Every frame of ``doc``, validated, in order (:class:`FrameChecker`, stored files looked
+    up in ``files``); raises :class:`FrameInvalid` or :class:`FrameFileInvalid` at the first
+    bad one, :class:`WorkLimit` when the work runs over ``budget``. A generator: one frame's
+    patch and scene at a time."""
+    checker = FrameChecker(doc.scene, budget=budget, files=files, first_frame=doc.first_frame)
     for k, patch in enumerate(doc.iter_patches()):
         yield checker.check(k, patch)
 

@@ -1,11 +1,13 @@
 """The job store: one SQLite file (``<data_dir>/jobs.sqlite3``) in WAL mode.
 
-Three tables: ``jobs`` (the document, its hash and Idempotency-Key, times, whether a cancel was
-asked), ``frames`` (one row per frame: what :class:`~.states.FrameStatus` holds, the number of
-tasks made for it, where and how fast it rendered, its merge patch of the job's scene) and
-``events`` (the job's log, ids increasing by one per job from 1). Nothing here decides a state:
-the manager computes every change through :mod:`.states` and writes it, with its event, inside
-one :meth:`JobStore.tx` transaction.
+Four tables: ``jobs`` (the document, its hash and Idempotency-Key, times, whether a cancel was
+asked, the number of its first frame), ``frames`` (one row per frame, keyed by the frame's
+number, first_frame + its index in the document: what :class:`~.states.FrameStatus` holds, the
+number of tasks made for it, where and how fast it rendered, its merge patch of the job's
+scene), ``events`` (the job's log, ids increasing by one per job from 1) and ``job_meshes``
+(which stored mesh files each job names, so that a file is not deleted while a job needs it).
+Nothing here decides a state: the manager computes every change through :mod:`.states` and
+writes it, with its event, inside one :meth:`JobStore.tx` transaction.
 
 One connection, shared by every thread behind a re-entrant lock. WAL with ``synchronous=NORMAL``
 survives a killed process (only a power cut may lose the last transactions) and lets other
@@ -39,7 +41,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     doc_hash         TEXT NOT NULL,          -- sha256 of the canonical JSON of the document
     document         TEXT NOT NULL,
     frame_count      INTEGER NOT NULL,
-    last_event       INTEGER NOT NULL DEFAULT 0
+    last_event       INTEGER NOT NULL DEFAULT 0,
+    first_frame      INTEGER NOT NULL DEFAULT 0
 );
 CREATE TABLE IF NOT EXISTS frames (
     job_id           TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
@@ -72,11 +75,20 @@ CREATE TABLE IF NOT EXISTS events (
     at     REAL NOT NULL,
     PRIMARY KEY (job_id, id)
 ) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS job_meshes (
+    mesh_id TEXT NOT NULL,                       -- a stored file's SHA-256 (meshstore)
+    job_id  TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
+    PRIMARY KEY (mesh_id, job_id)
+) WITHOUT ROWID;
+CREATE INDEX IF NOT EXISTS job_meshes_by_job ON job_meshes (job_id);
 """
+
+#: columns added after the first release, for stores made before them: (table, column, DDL)
+MIGRATIONS = (("jobs", "first_frame", "INTEGER NOT NULL DEFAULT 0"),)
 
 _JOB_COLUMNS = (
     "seq, id, name, priority, created_at, started_at, finished_at, cancel_requested, "
-    "idempotency_key, doc_hash, document, frame_count, last_event"
+    "idempotency_key, doc_hash, document, frame_count, last_event, first_frame"
 )
 _FRAME_COLUMNS = (
     "job_id, frame, state, attempts, failures, error, cancel_requested, dispatches, started_at, "
@@ -114,6 +126,8 @@ class JobRow:
     document: str
     frame_count: int
     last_event: int
+    #: the number of the job's first frame (its frames are first_frame ... + frame_count - 1)
+    first_frame: int = 0
 
 
 @dataclass(frozen=True)
@@ -179,6 +193,10 @@ class JobStore:
         self._conn.execute("PRAGMA foreign_keys=ON")
         self._conn.execute("PRAGMA busy_timeout=5000")
         self._conn.executescript(SCHEMA)
+        for table, column, ddl in MIGRATIONS:
+            have = {r[1] for r in self._conn.execute(f"PRAGMA table_info({table})")}
+            if column not in have:
+                self._conn.execute(f"ALTER TABLE {table} ADD COLUMN {column} {ddl}")
 
     def close(self) -> None:
         with self._lock:
@@ -235,12 +253,15 @@ class JobStore:
         doc_hash: str,
         document: str,
         frames: list[tuple[str, str]],
+        first_frame: int = 0,
+        meshes: Iterable[str] = (),
     ) -> None:
-        """A new job and its frames (``(patch JSON, spec)`` each, all queued)."""
+        """A new job and its frames (``(patch JSON, spec)`` each, all queued, numbered from
+        ``first_frame``), and the stored mesh files it names."""
         with self.tx():
             self._conn.execute(
                 "INSERT INTO jobs (id, name, priority, created_at, idempotency_key, doc_hash, "
-                "document, frame_count) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                "document, frame_count, first_frame) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     job_id,
                     name,
@@ -250,14 +271,19 @@ class JobStore:
                     doc_hash,
                     document,
                     len(frames),
+                    first_frame,
                 ),
             )
             self._conn.executemany(
                 "INSERT INTO frames (job_id, frame, state, patch, spec) VALUES (?, ?, ?, ?, ?)",
                 (
-                    (job_id, k, FrameState.queued.value, patch, spec)
-                    for k, (patch, spec) in enumerate(frames)
+                    (job_id, n, FrameState.queued.value, patch, spec)
+                    for n, (patch, spec) in enumerate(frames, start=first_frame)
                 ),
+            )
+            self._conn.executemany(
+                "INSERT OR IGNORE INTO job_meshes (mesh_id, job_id) VALUES (?, ?)",
+                ((mesh_id, job_id) for mesh_id in meshes),
             )
 
     def job(self, job_id: str) -> JobRow | None:
@@ -282,9 +308,26 @@ class JobStore:
 
     def delete_job(self, job_id: str) -> None:
         with self.tx():
+            self._conn.execute("DELETE FROM job_meshes WHERE job_id = ?", (job_id,))
             self._conn.execute("DELETE FROM events WHERE job_id = ?", (job_id,))
             self._conn.execute("DELETE FROM frames WHERE job_id = ?", (job_id,))
             self._conn.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
+
+    # -- stored mesh files the jobs name
+    def job_meshes(self, job_id: str) -> list[str]:
+        """Ids of the stored mesh files the job names."""
+        rows = self._all("SELECT mesh_id FROM job_meshes WHERE job_id = ? ORDER BY mesh_id",
+                         (job_id,))
+        return [r[0] for r in rows]
+
+    def mesh_jobs(self, mesh_id: str) -> list[str]:
+        """Ids of the jobs that name the stored mesh file, in submission order."""
+        rows = self._all(
+            "SELECT j.id FROM job_meshes m JOIN jobs j ON j.id = m.job_id WHERE m.mesh_id = ? "
+            "ORDER BY j.seq",
+            (mesh_id,),
+        )
+        return [r[0] for r in rows]
 
     # -- frames
     def frame(self, job_id: str, frame: int) -> FrameRow | None:
