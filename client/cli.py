@@ -13,6 +13,11 @@ gives it; 413: too large); 3 the service could not be reached.
 
 A job id may be given by any unique prefix of it (as ``git`` takes commit ids): an ambiguous
 prefix is an error that lists the jobs it matches.
+
+Frame numbers are the service's: a job's frames are numbered from its ``first_frame`` (0 unless
+the document or ``submit --frames 1001-1100`` says otherwise). A file pattern names one file per
+frame by its number: ``####`` is the number zero-padded to four digits (as many digits as
+``#``), ``%04d`` the same in printf style (``cache.####.ply``, ``shot/beauty.%04d.exr``).
 """
 
 from __future__ import annotations
@@ -20,9 +25,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -224,6 +231,46 @@ def _mesh_part(mesh: Path) -> tuple[str, bytes, str]:
     return (mesh.name, data, "application/octet-stream")
 
 
+# -- frame-numbered file patterns
+_HASHES = re.compile(r"#+")
+_PRINTF = re.compile(r"%(0?)(\d*)d")
+
+
+def frame_pattern(text: str) -> Callable[[int], str] | None:
+    """The file name of each frame number for a pattern with one ``####`` (the number padded
+    with zeros to as many digits as there are ``#``) or one printf ``%04d`` / ``%d``; None for
+    text with neither (a plain name). ValueError for a pattern with two of them."""
+    found = [(m, "#") for m in _HASHES.finditer(text)] + [
+        (m, "%") for m in _PRINTF.finditer(text)
+    ]
+    if not found:
+        return None
+    if len(found) > 1:
+        raise ValueError(
+            f"the pattern {text!r} has {len(found)} frame-number fields; give one (#### or %04d)"
+        )
+    m, kind = found[0]
+    width = len(m.group(0)) if kind == "#" else int(m.group(2) or 0)
+    head, tail = text[: m.start()], text[m.end() :]
+
+    def name(n: int) -> str:
+        return f"{head}{n:0{width}d}{tail}" if width else f"{head}{n}{tail}"
+
+    return name
+
+
+def _frame_range(text: str) -> range:
+    """'1001-1100' (both ends included) or '1001' as a range of frame numbers."""
+    m = re.fullmatch(r"\s*(-?\d+)\s*(?:-\s*(-?\d+)\s*)?", text)
+    if m is None:
+        raise _fail(f"--frames {text!r}: give FIRST-LAST (e.g. 1001-1100) or one number", 2)
+    first = int(m.group(1))
+    last = int(m.group(2)) if m.group(2) is not None else first
+    if last < first:
+        raise _fail(f"--frames {text!r}: the last frame is before the first", 2)
+    return range(first, last + 1)
+
+
 def _split_channels(values: list[str]) -> list[str]:
     return [c.strip() for v in values for c in v.split(",") if c.strip()]
 
@@ -260,8 +307,9 @@ def render(
         if height is not None:
             camera["height"] = height
     if method is not None or channels:
-        settings = doc.get("render") if isinstance(doc.get("render"), dict) else {}
-        settings = doc["render"] = dict(settings)
+        given = doc.get("render")
+        settings: dict[str, Any] = dict(given) if isinstance(given, dict) else {}
+        doc["render"] = settings
         if method is not None:
             settings["method"] = method
         if channels:
@@ -308,6 +356,137 @@ def _job_line(job: dict[str, Any]) -> str:
     )
 
 
+def _frame_count(doc: dict[str, Any]) -> int | None:
+    """How many frames the job document has, where it says (frames, or animate.count)."""
+    if isinstance(doc.get("frames"), list):
+        return len(doc["frames"])
+    animate = doc.get("animate")
+    if isinstance(animate, dict) and isinstance(animate.get("count"), int):
+        return int(animate["count"])
+    return None
+
+
+def _sequence_files(pattern: str, numbers: range) -> list[Path]:
+    """One existing mesh or point file per frame number; exit 2 naming the missing ones."""
+    try:
+        name = frame_pattern(pattern)
+    except ValueError as exc:
+        raise _fail(f"--points: {exc}", 2) from None
+    if name is None:
+        raise _fail(
+            f"--points {pattern!r} has no frame number in it: give a pattern such as "
+            "'cache.####.ply' or 'cache.%04d.ply'",
+            2,
+        )
+    files = [Path(name(n)) for n in numbers]
+    bad = sorted({f.suffix.lower() or "(no extension)" for f in files} - set(MESH_SUFFIXES))
+    if bad:
+        raise _fail(
+            f"--points {pattern!r}: unknown mesh file type {bad[0]!r}: the service reads "
+            f"{', '.join(MESH_SUFFIXES)} (convert an STL or other mesh to PLY or OBJ first)",
+            2,
+        )
+    missing = [(n, f) for n, f in zip(numbers, files) if not f.is_file()]
+    if missing:
+        shown = ", ".join(f"{f} (frame {n})" for n, f in missing[:5])
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise _fail(
+            f"--points: {len(missing)} of {len(files)} files are missing: {shown}{more}; "
+            "nothing was uploaded",
+            2,
+        )
+    return files
+
+
+def _upload_points(files: list[Path]) -> list[str]:
+    """Each file's id on the service (its SHA-256), uploading those it does not hold yet (a
+    HEAD /v1/meshes/{id} first; a file the sequence repeats is sent once), with a progress bar
+    on stderr; then one summary line on stderr (stdout keeps only the job id)."""
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        DownloadColumn,
+        Progress,
+        TimeRemainingColumn,
+        TransferSpeedColumn,
+    )
+
+    ids: list[str] = []
+    for f in files:
+        digest = _sha256(f)
+        if digest is None:
+            raise _fail(f"cannot read {f}", 2)
+        ids.append(digest)
+    unique = dict(zip(ids, files))  # id -> its first file
+    try:
+        with _http() as c:
+            todo = []
+            for mesh_id, f in unique.items():
+                r = c.head(f"/v1/meshes/{mesh_id}")
+                if r.status_code == 404:
+                    todo.append((mesh_id, f))
+                elif r.status_code >= 400:
+                    r = c.get(f"/v1/meshes/{mesh_id}")  # HEAD has no body: ask for the error
+                    raise _fail(_error_text(r), 1)
+            total = sum(f.stat().st_size for _, f in todo)
+            with Progress(
+                "[progress.description]{task.description}",
+                BarColumn(),
+                DownloadColumn(),
+                TransferSpeedColumn(),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=False,
+            ) as bar:
+                task = bar.add_task(f"uploading {len(todo)} file(s)", total=total or 1)
+                for mesh_id, f in todo:
+                    data = f.read_bytes()
+                    r = c.post(
+                        "/v1/meshes",
+                        content=data,
+                        params={"format": f.suffix.lower().lstrip(".")},
+                        headers={"Content-Type": "application/octet-stream"},
+                    )
+                    if r.status_code >= 400:
+                        code = 2 if r.status_code in INPUT_REFUSED else 1
+                        raise _fail(f"{f}: {_error_text(r)}", code)
+                    if r.json().get("id") != mesh_id:
+                        raise _fail(f"{f}: the service stored it under another id", 1)
+                    bar.advance(task, len(data))
+                if not todo:
+                    bar.update(task, completed=1)
+    except httpx.TransportError as exc:
+        raise _fail(f"cannot reach the service at {ctx.server}: {exc}", 3) from None
+    sent = sum(f.stat().st_size for _, f in todo)
+    typer.echo(
+        f"points: {len(files)} file(s), {len(todo)} uploaded ({sent} bytes), "
+        f"{len(unique) - len(todo)} already on the service",
+        err=True,
+    )
+    return ids
+
+
+def _with_points(doc: dict[str, Any], numbers: range, pattern: str) -> dict[str, Any]:
+    """The job document with each frame's patch naming its uploaded file (mesh.file)."""
+    count = _frame_count(doc)
+    if count is not None and count != len(numbers):
+        raise _fail(
+            f"the job has {count} frames but --frames gives {len(numbers)} "
+            f"({numbers[0]}-{numbers[-1]}); give one number per frame",
+            2,
+        )
+    ids = _upload_points(_sequence_files(pattern, numbers))
+    given = doc.get("frames")
+    frames: list[Any] = given if isinstance(given, list) else [{}] * len(ids)
+    patched = []
+    for frame, mesh_id in zip(frames, ids):
+        patch: dict[str, Any] = dict(frame) if isinstance(frame, dict) else {}
+        mesh = patch.get("mesh")
+        patch["mesh"] = {**(mesh if isinstance(mesh, dict) else {}), "file": mesh_id}
+        patched.append(patch)
+    return {**doc, "frames": patched}
+
+
 @app.command()
 def submit(
     job: Annotated[Path, typer.Argument(help="job document (JSON): scene, frames, animate")],
@@ -316,10 +495,45 @@ def submit(
         typer.Option(help="resubmitting with the same key returns the same job, not a new one"),
     ] = None,
     wait: Annotated[bool, typer.Option(help="watch the job until it ends")] = False,
+    points: Annotated[
+        str | None,
+        typer.Option(
+            help="one point or mesh file per frame (a particle cache), by a pattern whose "
+            "#### (or %04d) is the frame number, e.g. 'cache.####.ply': each file is uploaded "
+            "once (skipped when the service has it already) and each frame's mesh.file names "
+            "its own"
+        ),
+    ] = None,
+    frames: Annotated[
+        str | None,
+        typer.Option(
+            help="the job's frame numbers, FIRST-LAST (e.g. 1001-1100): its first_frame, and "
+            "with --points the files to read; default: the document's own"
+        ),
+    ] = None,
 ) -> None:
     """Submit an animation job; prints its id."""
+    doc = _read_json(job, "job")
+    if frames is not None:
+        numbers = _frame_range(frames)
+        given = doc.get("first_frame")
+        if given is not None and given != numbers[0]:
+            raise _fail(
+                f"the job document's first_frame is {given} but --frames starts at "
+                f"{numbers[0]}; give one of them",
+                2,
+            )
+        doc["first_frame"] = numbers[0]
+    if points is not None:
+        if frames is None:
+            first = doc.get("first_frame", 0)
+            count = _frame_count(doc)
+            if not isinstance(first, int) or count is None:
+                raise _fail("--points needs --frames FIRST-LAST (the frames to upload)", 2)
+            numbers = range(first, first + count)
+        doc = _with_points(doc, numbers, points)
     headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
-    r = _call("POST", "/v1/jobs", json=_read_json(job, "job"), headers=headers)
+    r = _call("POST", "/v1/jobs", json=doc, headers=headers)
     body = r.json()
     typer.echo(body["id"])
     if wait:
@@ -477,7 +691,15 @@ def _sha256(path: Path) -> str | None:
 @app.command()
 def fetch(
     job_id: JobIdArg,
-    out_dir: Annotated[Path, typer.Option("-o", "--out", help="directory for the frames")],
+    out: Annotated[
+        str,
+        typer.Option(
+            "-o",
+            "--out",
+            help="a directory for the frames (DIR/frame_NNNNNN.exr), or a file pattern whose "
+            "#### (or %04d) is the frame number, e.g. 'shot/beauty.####.exr'",
+        ),
+    ],
     overwrite: Annotated[
         bool,
         typer.Option(
@@ -487,9 +709,16 @@ def fetch(
         ),
     ] = False,
 ) -> None:
-    """Download a job's finished frames as OUT/frame_NNNNNN.exr, each checked against the
-    SHA-256 the service gives for it. A file already there that is this job's frame (same
+    """Download a job's finished frames, named by their frame numbers: as OUT/frame_NNNNNN.exr,
+    or by the pattern OUT ('shot/beauty.####.exr': beauty.1001.exr ...), each checked against
+    the SHA-256 the service gives for it. A file already there that is this job's frame (same
     SHA-256) is kept; one that is not is refused (exit 2), or replaced with --overwrite."""
+    try:
+        by_pattern = frame_pattern(out)
+    except ValueError as exc:
+        raise _fail(f"--out: {exc}", 2) from None
+    out_dir = Path(out).parent if by_pattern is not None else Path(out)
+    name = by_pattern or (lambda n: str(Path(out) / f"frame_{n:06d}.exr"))
     job = _job(job_id)
     job_id = job["id"]
     done = [f for f in job.get("frames", []) if f["state"] == "done"]
@@ -497,7 +726,7 @@ def fetch(
     foreign: list[Path] = []
     kept = 0
     for f in done:
-        path = out_dir / f"frame_{f['frame']:06d}.exr"
+        path = Path(name(f["frame"]))
         if path.exists():
             if f.get("sha256") and _sha256(path) == f["sha256"]:
                 kept += 1

@@ -387,4 +387,3 @@ def test_a_farm_worker_reads_the_file_from_the_shared_storage_root(
     want = pocl.render(Scene.model_validate(inline)).to_exr(job="jf", frame=1001)
     assert decode_exr(got)[1]["Z"].tobytes() == decode_exr(want)[1]["Z"].tobytes()
     assert decode_exr(got)[0]["isomarch/frame"] == 1001
-
