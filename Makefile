@@ -7,7 +7,7 @@ HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
 .PHONY: profile openapi run test test-slow test-all test-browser bench bench-jobs bench-cache \
-        bench-interactive report report-smoke mutants lint clean venv
+        bench-interactive report report-smoke mutants lint lock clean venv
 
 venv: $(STAMP)
 
@@ -68,6 +68,10 @@ mutants: $(STAMP)
 # the HTTP contract, exported from the app's models and routes (tests/contract fails on drift)
 openapi: $(STAMP)
 	$(VENV)/bin/isomarch-server openapi -o openapi.yaml
+
+# docker/requirements.lock, the one lock of every image, from pyproject.toml (docs/farm.md, "Upgrades")
+lock:
+	sh docker/lock.sh
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check server client tests bench
