@@ -52,6 +52,47 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
     return (c >= a && c <= b) ? c : 0.5f * (a + b);
 }
 
+/* g(t) and its slope along the ray, dg/dt = grad F . d (one gradient evaluation). */
+inline float im_g_slope(const im_field_t *fld, im_ray_t r, float t, float *slope)
+{
+    float3 grad;
+    float f = im_field_grad(fld, im_at(r, t), &grad);
+    *slope = dot(grad, r.d);
+    return f - fld->threshold;
+}
+
+/* Newton on g from t (g = gt, slope st there), where the crossing lies towards `dir` and the ray
+ * is on side `before` until it: at most two steps, each landing within `reach` of t on that side,
+ * then the root confirmed by a sign change of g across [x - tol/2, x + tol/2] from `before` to
+ * the other side (two evaluations). Returns the secant root of that bracket, or -1 when Newton
+ * does not land so (g flat or turning, a step out of reach or backwards, no sign change): the
+ * caller's search then runs as if Newton had not been tried, so Newton only ever shortens it. */
+inline float im_newton_root(const im_field_t *fld, im_ray_t r, float t, float gt, float st,
+                            float dir, int before, float reach, float t_min, float tol,
+                            int *cost)
+{
+    float x = t, gx = gt, sx = st;
+    for (int k = 0; k < 2; ++k) {
+        float dx = -gx / sx;
+        if (!(fabs(dx) <= reach)) return -1.0f; /* also a zero slope and NaN */
+        x += dx;
+        if (!((x - t) * dir > -0.5f * tol && fabs(x - t) <= reach) || x < t_min)
+            return -1.0f;
+        if (fabs(dx) <= 0.5f * tol || k == 1)
+            break;
+        gx = im_g_slope(fld, r, x, &sx);
+        ++*cost;
+    }
+    float a = fmax(x - 0.5f * tol, t_min), b = x + 0.5f * tol;
+    float ga = im_g(fld, r, a), gb = im_g(fld, r, b);
+    *cost += 2;
+    if ((ga > 0.0f) != before || (gb > 0.0f) == before)
+        return -1.0f;
+    float denom = gb - ga;
+    float c = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);
+    return (c >= a && c <= b) ? c : 0.5f * (a + b);
+}
+
 /* Moves an interpolant root t to the true field's. The interpolant differs from F by up to its
  * interpolation error over the cell, so the true root may lie on either side of t, outside the
  * cell's segment, by up to that error over the slope of F along the ray: the search window is
@@ -62,13 +103,20 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
  * polishes the first bracket found by regula falsi. The backward search stops at `t_min` (the
  * ray's start). Returns -1 when F shows no sign change in either window: then the interpolant's
  * crossing is spurious (it overshoots T where F only comes near it). `before` is the sign (1:
- * inside) of the ray before the crossing; the polish stops once the bracket is shorter than `tol`. */
+ * inside) of the ray before the crossing; the polish stops once the bracket is shorter than `tol`.
+ * Newton (im_newton_root) is tried first and the search runs only when it does not land. */
 inline float im_refine_true(const im_field_t *fld, im_ray_t r, float t, int before, float step,
                             float t_min, int iters, float tol, int *cost)
 {
-    float gt = im_g(fld, r, t);
+    float st;
+    float gt = im_g_slope(fld, r, t, &st);
     ++*cost;
     float first = (gt > 0.0f) == before ? 1.0f : -1.0f;
+    /* Newton, within the search's first steps (the interpolant's root is usually far closer
+     * to F's than a cell / 8): 4 evaluations where the search and regula falsi take about 9 */
+    float xn = im_newton_root(fld, r, t, gt, st, first, before, 4.0f * step, t_min, tol, cost);
+    if (xn >= 0.0f)
+        return xn;
     for (int pass = 0; pass < 2; ++pass) {
         float dir = pass == 0 ? first : -first;
         float a = t, ga = gt, h = step, b = t;
