@@ -2840,6 +2840,23 @@ components:
             $ref: '#/components/schemas/Channel'
           title: Channels
           type: array
+        samples:
+          default: 1
+          description: 'antialiasing: n x n stratified sub-samples per pixel, 1 <= n <= 8 (1: one ray
+            through each pixel centre). A is then the covered fraction of the samples, R, G, B their mean
+            (premultiplied), Z, T, N and P those of the nearest covered sample, cost their sum (docs/field.md,
+            Samples)'
+          maximum: 8
+          minimum: 1
+          title: Samples
+          type: integer
+        adaptive:
+          default: true
+          description: 'with samples > 1: trace one ray per pixel first, then the n x n samples only of
+            pixels whose 3x3 neighbourhood shows an edge (coverage, a depth jump, a sharp turn of N);
+            false: every pixel gets n x n samples'
+          title: Adaptive
+          type: boolean
         z_background:
           default: 10000000000.0
           description: Z written where A = 0 (finite, so no Inf reaches a file)
@@ -2874,6 +2891,8 @@ components:
             refine_iters: 8
             tail_cutoff: 1.0e-09
             channels: []
+            samples: 1
+            adaptive: true
             z_background: 10000000000.0
       required:
       - mesh
@@ -3007,6 +3026,8 @@ components:
           - /render/refine_iters
           - /render/tail_cutoff
           - /render/channels
+          - /render/samples
+          - /render/adaptive
           - /render/z_background
         from:
           $ref: '#/components/schemas/TrackValue'

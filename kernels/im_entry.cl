@@ -36,11 +36,16 @@
     f.bin_dims = bin_dims; f.threshold = threshold; f.sharpness = sharpness;                   \
     IM_NOISE_FILL(f)
 
-/* Camera and image, per FIELD.md section 5, in the local frame. */
+/* Camera and image, per FIELD.md section 5, in the local frame. A launch traces either the
+ * pixel centres of rows [row0, row0 + global_size(1)) (n_samples = 0), or a list of rays
+ * (n_samples > 0, the antialiasing pass, trace.py): work-item k takes the pixel-space position
+ * sample_xy[k], where (i + 0.5, j + 0.5) is the centre of pixel (i, j), writes output k, and
+ * row0 is unused. */
 #define IM_CAMERA_ARGS                                                                         \
     const int width, const int height, const int row0, const float4 cam_o, const float4 cam_f, \
         const float4 cam_r, const float4 cam_u, const float2 tan_xy, const float t_near,       \
-        const float t_far, const float4 light
+        const float t_far, const float4 light, __global const float2 *sample_xy,               \
+        const int n_samples
 
 #define IM_OUT_ARGS __global float4 *out_rgba, __global float *out_z IM_OUT_N IM_OUT_P IM_OUT_T IM_OUT_COST
 #if IM_WANT_N
@@ -64,18 +69,36 @@
 #define IM_OUT_COST
 #endif
 
-inline im_ray_t im_camera_ray(int i, int j, int width, int height, float4 cam_o, float4 cam_f,
+/* The ray through pixel-space position s (x from the left, y from the top, in pixels). */
+inline im_ray_t im_camera_ray(float2 s, int width, int height, float4 cam_o, float4 cam_f,
                               float4 cam_r, float4 cam_u, float2 tan_xy)
 {
-    float x = (2.0f * ((float)i + 0.5f) / (float)width - 1.0f) * tan_xy.x;
-    float y = (1.0f - 2.0f * ((float)j + 0.5f) / (float)height) * tan_xy.y;
+    float x = (2.0f * s.x / (float)width - 1.0f) * tan_xy.x;
+    float y = (1.0f - 2.0f * s.y / (float)height) * tan_xy.y;
     im_ray_t r;
     r.o = cam_o.xyz;
     r.d = normalize(cam_f.xyz + x * cam_r.xyz + y * cam_u.xyz);
     return r;
 }
 
-/* Writes one pixel: a hit at t (t < 0: a miss). */
+/* Every render kernel's prologue: the work-item's output index `pix` and its ray `r` (see
+ * IM_CAMERA_ARGS); a work-item past the image or the list returns. */
+#define IM_PRIMARY_RAY(pix, r)                                                                 \
+    size_t pix;                                                                                \
+    float2 pos_;                                                                               \
+    if (n_samples > 0) {                                                                       \
+        pix = get_global_id(0);                                                                \
+        if (pix >= (size_t)n_samples) return;                                                  \
+        pos_ = sample_xy[pix];                                                                 \
+    } else {                                                                                   \
+        int i_ = get_global_id(0), j_ = row0 + get_global_id(1);                               \
+        if (i_ >= width || j_ >= height) return;                                               \
+        pix = (size_t)j_ * width + i_;                                                         \
+        pos_ = (float2)((float)i_ + 0.5f, (float)j_ + 0.5f);                                   \
+    }                                                                                          \
+    im_ray_t r = im_camera_ray(pos_, width, height, cam_o, cam_f, cam_r, cam_u, tan_xy)
+
+/* Writes output `pix`: a hit at t (t < 0: a miss). */
 #define IM_WRITE_PIXEL(fld, r, t, cost)                                                        \
     do {                                                                                       \
         float3 n_ = (float3)(0.0f), p_ = (float3)(0.0f);                                       \
@@ -271,11 +294,8 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                              __global const uint *masks, const int bisect_iters,
                              const int refine_iters, const float z_background, IM_OUT_ARGS)
 {
-    int i = get_global_id(0), j = row0 + get_global_id(1);
-    if (i >= width || j >= height) return;
-    size_t pix = (size_t)j * width + i;
+    IM_PRIMARY_RAY(pix, r);
     IM_FIELD_FILL(fld);
-    im_ray_t r = im_camera_ray(i, j, width, height, cam_o, cam_f, cam_r, cam_u, tan_xy);
     const float bsize = cell * IM_BRICK;
     const float inv_cell = 1.0f / cell;
     float t0 = t_near, t1 = t_far, hit = -1.0f;
@@ -389,11 +409,8 @@ __kernel void im_render_march(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float4 box_hi
                               const float step, const int bisect_iters, const float z_background,
                               IM_OUT_ARGS)
 {
-    int i = get_global_id(0), j = row0 + get_global_id(1);
-    if (i >= width || j >= height) return;
-    size_t pix = (size_t)j * width + i;
+    IM_PRIMARY_RAY(pix, r);
     IM_FIELD_FILL(fld);
-    im_ray_t r = im_camera_ray(i, j, width, height, cam_o, cam_f, cam_r, cam_u, tan_xy);
     float t0 = t_near, t1 = t_far, hit = -1.0f;
     int cost = 0;
     if (im_clip_box(r, (float3)(0.0f), box_hi.xyz, &t0, &t1)) {
@@ -422,11 +439,8 @@ __kernel void im_render_segment(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float4 box_
                                 const float h_min, const int max_steps, const int iters,
                                 const float z_background, IM_OUT_ARGS)
 {
-    int i = get_global_id(0), j = row0 + get_global_id(1);
-    if (i >= width || j >= height) return;
-    size_t pix = (size_t)j * width + i;
+    IM_PRIMARY_RAY(pix, r);
     IM_FIELD_FILL(fld);
-    im_ray_t r = im_camera_ray(i, j, width, height, cam_o, cam_f, cam_r, cam_u, tan_xy);
     float t0 = t_near, t1 = t_far, hit = -1.0f;
     int cost = 0;
     if (im_clip_box(r, (float3)(0.0f), box_hi.xyz, &t0, &t1)) {

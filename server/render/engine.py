@@ -12,12 +12,13 @@ Stages (each timed in :attr:`Frame.stats`):
 3. *corners*: F - T at the (IM_BRICK+1)^3 corners of each kept brick; bricks whose corners all
    share a sign leave the brick table for the side they are on; in the no-miss mode, the cells
    whose corners agree but whose bound admits a crossing are marked "maybe".
-4. *render*: one work-item per pixel, in bands of rows so a render can be cancelled between
-   launches: a brick DDA, a cell DDA in occupied bricks, one sign sequence of F - T carried
-   through every brick and cell (empty bricks and cells without a crossing by their recorded
-   side), the exact first root of the trilinear interpolant (a cubic along the ray) in alive
-   cells, then regula falsi on the true F; in the no-miss mode, alive and maybe cells are
-   traced on F by segment tracing instead.
+4. *render*: one work-item per pixel (antialiasing: then per sub-sample of the pixels on
+   edges, trace.py), in bands so a render can be cancelled between launches: a brick DDA, a
+   cell DDA in occupied bricks, one sign sequence of F - T carried through every brick and
+   cell (empty bricks and cells without a crossing by their recorded side), the exact first
+   root of the trilinear interpolant (a cubic along the ray) in alive cells, then regula falsi
+   on the true F; in the no-miss mode, alive and maybe cells are traced on F by segment
+   tracing instead.
 
 Stages 1-3 are kept per scene content (:class:`Prepared`), so a frame that changes only the
 camera or the channels skips them. The plain marching baseline (method "march") and segment
@@ -180,8 +181,13 @@ class Renderer:
             return Frame(cam, blank_channels(scene), stats)
 
         t = time.perf_counter()
-        channels = trace(self.dev, scene, spec, built, ready, cancel)
+        channels, sampling = trace(self.dev, scene, spec, built, ready, cancel)
         stats["render_s"] = time.perf_counter() - t
+        if scene.render.samples > 1:  # absent at one sample: such a frame's EXR is as before
+            stats["samples"] = scene.render.samples
+            stats["pixels_refined"] = sampling.refined
+            stats["sample_rays"] = sampling.rays
+            stats["refine_s"] = sampling.seconds
         stats["kernel_s"] = self.dev.kernel_times()
         stats["total_s"] = time.perf_counter() - t_start
         stats["width"], stats["height"] = cam.width, cam.height

@@ -74,13 +74,19 @@ def estimate(scene: Scene) -> Estimate:
     )
 
 
+#: sample rays per antialiasing launch (trace.py holds two bands of per-sample buffers); here
+#: so that this pure module can bound them
+SAMPLE_BAND = 1 << 16
+
+
 def memory_bound(scene: Scene, spec: KernelSpec, vertices: int) -> int:
     """An upper bound on the device memory one frame of ``scene`` holds at once, known before
     any kernel runs. The lattice is sized on the box the device tightens, which may be more
     cubic than the analytic one, so bricks are bounded per axis by what ``resolution`` cells on
     the ladder (at most 2^(1/4) more) and the snapped origin (one more brick) can give; vertex
     bin entries by both vertices x bins and the bins' entry budget (build_bins never exceeds
-    it, or uses one bin); every brick may be kept."""
+    it, or uses one bin); every brick may be kept. Antialiasing adds two bands of sample
+    positions and per-sample outputs, whatever the samples and the share refined."""
     res = scene.render.grid.resolution
     per_axis = math.ceil((math.floor(res * 2.0 ** (1.0 / LADDER_STEPS)) + 1) / BRICK) + 1
     bricks = per_axis**3
@@ -90,7 +96,11 @@ def memory_bound(scene: Scene, spec: KernelSpec, vertices: int) -> int:
     if spec.method == "grid":
         mem += bricks * ((BRICK + 1) ** 3 * 4 + 3 * MASK_WORDS * 4 + 1 + 16)
     w, h = scene.camera.width, scene.camera.height
-    mem += w * h * 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance + spec.cost)
+    per_ray = 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance + spec.cost)
+    mem += w * h * per_ray + 8  # the pixel pass's outputs and its placeholder sample list
+    if scene.render.samples > 1:
+        # antialiasing: two bands of sample positions and per-sample outputs (trace.py)
+        mem += 2 * SAMPLE_BAND * (8 + per_ray)
     return int(mem)
 
 
@@ -110,6 +120,11 @@ class FrameStats(TypedDict, total=False):
     field_s: float  #: stage 1: the field's bound, lattice and bins
     prep_s: float  #: stages 2-3: front and corners (grid method)
     render_s: float  #: stage 4: the per-pixel kernels
+    # antialiasing (render.samples > 1 only; trace.py)
+    samples: int  #: strata per axis, n: n x n sub-samples in a refined pixel
+    pixels_refined: int  #: pixels that got them (all with render.adaptive false)
+    sample_rays: int  #: sub-sample rays of the second pass (pixels_refined * n * n)
+    refine_s: float  #: the second pass, included in render_s
     total_s: float  #: the renderer's whole time for the frame
     kernel_s: dict[str, float]  #: device time per kernel name, from profiling events
     width: int

@@ -40,6 +40,8 @@ MIN_THRESHOLD = 1.0e-30
 #: Narrowest vertical field of view, degrees: the projection divides by tan(fov_y / 2), and the
 #: float32 ray directions of adjacent pixels stop differing long before tan underflows.
 MIN_FOV_Y_DEG = 1.0e-3
+#: Most antialiasing strata per axis (render.samples): 8 x 8 = 64 sub-samples a pixel.
+MAX_SAMPLES = 8
 
 
 class _Model(BaseModel):
@@ -280,6 +282,19 @@ class RenderSettings(_Model):
         "tail_cutoff * threshold",
     )
     channels: list[Channel] = Field(default_factory=list)
+    samples: Annotated[int, Field(ge=1, le=MAX_SAMPLES)] = Field(
+        default=1,
+        description="antialiasing: n x n stratified sub-samples per pixel, 1 <= n <= 8 (1: one "
+        "ray through each pixel centre). A is then the covered fraction of the samples, R, G, B "
+        "their mean (premultiplied), Z, T, N and P those of the nearest covered sample, cost "
+        "their sum (docs/field.md, Samples)",
+    )
+    adaptive: bool = Field(
+        default=True,
+        description="with samples > 1: trace one ray per pixel first, then the n x n samples "
+        "only of pixels whose 3x3 neighbourhood shows an edge (coverage, a depth jump, a sharp "
+        "turn of N); false: every pixel gets n x n samples",
+    )
     z_background: FiniteFloat = Field(
         default=1.0e10, description="Z written where A = 0 (finite, so no Inf reaches a file)"
     )
