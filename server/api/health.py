@@ -123,13 +123,17 @@ def _farm_reasons(request: Request, svc: Service) -> list[HealthReason]:
                     p.exists(keys.worker(name.decode() if isinstance(name, bytes) else name))
                 alive = sum(1 for a in p.execute() if a)
     except (redis.RedisError, OSError, ValueError) as exc:
-        # the URL is not named: it may carry a password (the server log has it, redacted)
-        kind = "did not answer in time" if isinstance(exc, redis.TimeoutError) else "unreachable"
+        # the URL is not named: it may carry a password (the job backend logs it, redacted)
+        what = (
+            f"did not answer within {REDIS_TIMEOUT_S} s"
+            if isinstance(exc, redis.TimeoutError)
+            else "cannot be reached"
+        )
         return [
             HealthReason(
                 component="redis",
-                reason=f"the farm's Redis is {kind} (within {REDIS_TIMEOUT_S} s): frames "
-                "cannot be handed to workers, nor their reports heard",
+                reason=f"the farm's Redis {what}: frames cannot be handed to workers, nor "
+                "their reports heard",
             )
         ]
     if alive == 0:

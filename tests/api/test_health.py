@@ -155,14 +155,14 @@ def test_farm_health_follows_its_redis_and_its_workers(pocl: Renderer, tmp_path:
                 took = time.monotonic() - t0
             finally:
                 os.kill(srv.proc.pid, signal.SIGCONT)
-            assert "did not answer in time" in body["reasons"][0]["reason"], body
+            assert "did not answer within" in body["reasons"][0]["reason"], body
             print(f"\nhealth with Redis frozen: two answers in {took * 1000:.0f} ms")
             assert took < 2 * (2 * REDIS_TIMEOUT_S + 0.5), took
             wait_for(lambda: _get(c)[1]["status"] == "ok", 60, "Redis to answer again", 0.2)
 
             srv.kill()
             body = _assert_degraded(c, "redis")
-            assert "unreachable" in body["reasons"][0]["reason"], body
+            assert "cannot be reached" in body["reasons"][0]["reason"], body
             assert srv.url not in " ".join(body["problems"])
             took = max(_get(c)[2] for _ in range(3))
             print(f"health with Redis killed: answered in {took * 1000:.0f} ms")

@@ -9,7 +9,10 @@ renders in milliseconds:
 - ``test_api_under_every_check`` (``make test-slow``, issue 13): at least 100 examples per
   operation and every check schemathesis has (its default set: also valid data accepted,
   invalid data refused, a wrong method, a missing header, auth that is not ignored). No 5xx at
-  all; see its docstring for the one answer read against the Error body.
+  all, and no violation: valid data may be refused only for a rule no schema can state
+  (BEYOND_THE_SCHEMA, the service's limits) or a violation known and not fixed yet
+  (KNOWN_VIOLATIONS), each counted and printed (``-s``): 4,623 cases over 19 operations in
+  50 s here.
 """
 
 from __future__ import annotations
@@ -91,6 +94,12 @@ def test_api_matches_its_contract(case: schemathesis.Case, session: Any) -> None
 SLOW_EXAMPLES = 100
 
 _RENDER_OPS = ("POST /v1/render", "POST /v1/render/check")
+#: where a mesh file's bytes are read, and the fields their errors name
+_MESH_FILE_FIELDS = {
+    "POST /v1/render": {"mesh"},
+    "POST /v1/render/check": {"mesh"},
+    "POST /v1/meshes": {"body", "format"},
+}
 #: phrases of the validators' rules across fields, each in openapi.yaml's descriptions
 #: (test_openapi.py checks that the spec says them)
 _ACROSS_FIELDS = (
@@ -103,15 +112,19 @@ _ACROSS_FIELDS = (
     "patches but animate.count is",
 )
 
+#: one field error of a 422: ``{field, message, type}`` (the body's own, for a body without
+#: a list of errors)
+FieldErr = dict[str, Any]
+
 
 @dataclass(frozen=True)
 class BeyondTheSchema:
-    """A 422 (or 413) of schema-valid data that is no violation: a rule no JSON Schema can
-    state, which openapi.yaml says in words."""
+    """A field error of schema-valid data that is no violation: a rule no JSON Schema can
+    state, which openapi.yaml says in words. ``matches(operation, error)``."""
 
     name: str
     why: str
-    matches: Callable[[str, int, dict[str, Any]], bool]
+    matches: Callable[[str, FieldErr], bool]
 
 
 def _body(response: Any) -> dict[str, Any]:
@@ -124,42 +137,31 @@ def _body(response: Any) -> dict[str, Any]:
 
 BEYOND_THE_SCHEMA = (
     BeyondTheSchema(
-        "service limits",
-        "the limits are settings of the running service (GET /v1/health lists them; this app "
-        "has small ones), and the cost limits (grid cells, device memory) depend on the whole "
-        "scene: 413 payload_too_large or 422 limit_exceeded, naming the limit",
-        lambda op, status, body: (status, body.get("code"))
-        in ((413, "payload_too_large"), (422, "limit_exceeded")),
-    ),
-    BeyondTheSchema(
         "mesh file content",
-        "the mesh part of a multipart render is a file (format: binary): whether its bytes "
-        "are a mesh of its format is not a schema's to say",
-        lambda op, status, body: op in _RENDER_OPS
-        and status == 422
-        and body.get("field") == "mesh"
-        and not body.get("errors"),
+        "a mesh file is bytes (format: binary): whether they are a mesh of their format (and "
+        "of the format a request declares) is not a schema's to say",
+        lambda op, e: e.get("type") is None and e.get("field") in _MESH_FILE_FIELDS.get(op, ()),
     ),
     BeyondTheSchema(
         "rules across fields",
         "a camera's look_at != position, up not parallel to the view, far > near; per-vertex "
         "lists as long as the vertices; a track's ends of one shape; frames as many as "
         "animate.count (each said in its schema's description)",
-        lambda op, status, body: status == 422
-        and body.get("code") == "validation_error"
-        and any(p in str(body.get("message")) for p in _ACROSS_FIELDS),
+        lambda op, e: any(p in str(e.get("message")) for p in _ACROSS_FIELDS),
     ),
     BeyondTheSchema(
         "a job frame's merged scene",
         "a job's scene may be partial and each frame is a JSON merge patch of it (RFC 7396): "
         "the frame's scene is known only once merged, and is validated then (its error names "
         "the frame, frames.N)",
-        lambda op, status, body: op == "POST /v1/jobs"
-        and status == 422
-        and body.get("code") == "validation_error"
-        and str(body.get("field") or "").startswith("frames."),
+        lambda op, e: op == "POST /v1/jobs" and str(e.get("field") or "").startswith("frames."),
     ),
 )
+
+#: the limits: settings of the running service (GET /v1/health lists them; this app has small
+#: ones) and cost limits (grid cells, device memory) of the whole scene, so no schema states
+#: them; a 413 payload_too_large or 422 limit_exceeded names the limit
+LIMITS = "service limits"
 
 #: Violations found and not fixed yet: each excused here is counted and has a strict xfail test
 #: below that turns into a failure once it is fixed (then its entry goes)
@@ -169,10 +171,7 @@ KNOWN_VIOLATIONS = (
         "JSON Schema's integer is any number with a zero fraction (32.0 is one), but the "
         "routes validate in pydantic's strict mode, which takes only 32 for an int: "
         "test_an_integral_number_is_an_integer",
-        lambda op, status, body: status == 422
-        and body.get("code") == "validation_error"
-        and bool(body.get("errors"))
-        and all(e.get("type") == "int_type" for e in body["errors"]),
+        lambda op, e: e.get("type") == "int_type",
     ),
 )
 
@@ -181,17 +180,36 @@ SEEN: Counter[str] = Counter()
 EXCUSED: Counter[str] = Counter()
 
 
+def _excuses(op: str, status: int, body: dict[str, Any]) -> list[str] | None:
+    """The rules that excuse refusing this schema-valid request, one per field error; None
+    when some error has none (a violation)."""
+    if (status, body.get("code")) in ((413, "payload_too_large"), (422, "limit_exceeded")):
+        return [LIMITS]
+    if status != 422 or body.get("code") != "validation_error":
+        return None
+    errors: list[FieldErr] = body.get("errors") or [
+        {"field": body.get("field"), "message": body.get("message"), "type": None}
+    ]
+    names = []
+    for e in errors:
+        rule = next((r for r in (*BEYOND_THE_SCHEMA, *KNOWN_VIOLATIONS) if r.matches(op, e)), None)
+        if rule is None:
+            return None
+        names.append(rule.name)
+    return names
+
+
 def valid_data_is_accepted(ctx: Any, response: Any, case: schemathesis.Case) -> bool | None:
-    """schemathesis's positive_data_acceptance, but for the rules of BEYOND_THE_SCHEMA."""
+    """schemathesis's positive_data_acceptance, but for the rules of BEYOND_THE_SCHEMA, the
+    service's limits and the KNOWN_VIOLATIONS, each counted."""
     try:
         return positive_data_acceptance(ctx, response, case)
     except RejectedPositiveData:
-        op, body = case.operation.label, _body(response)
-        for rule in (*BEYOND_THE_SCHEMA, *KNOWN_VIOLATIONS):
-            if rule.matches(op, response.status_code, body):
-                EXCUSED[rule.name] += 1
-                return None
-        raise
+        names = _excuses(case.operation.label, response.status_code, _body(response))
+        if names is None:
+            raise
+        EXCUSED.update(set(names))
+        return None
 
 
 @pytest.fixture(scope="module")
@@ -204,8 +222,8 @@ def served(pocl: Renderer) -> Iterator[str]:
     print(f"\nschemathesis: {sum(SEEN.values())} cases over {len(SEEN)} operations")
     for label, n in sorted(SEEN.items()):
         print(f"  {n:6d}  {label}")
-    for rule in BEYOND_THE_SCHEMA:
-        print(f"  excused, {rule.name}: {EXCUSED[rule.name]}")
+    for name in (LIMITS, *(rule.name for rule in BEYOND_THE_SCHEMA)):
+        print(f"  excused, {name}: {EXCUSED[name]}")
     for rule in KNOWN_VIOLATIONS:
         print(f"  KNOWN VIOLATION, {rule.name}: {EXCUSED[rule.name]}")
 
@@ -224,7 +242,8 @@ def test_api_under_every_check(case: schemathesis.Case, served: str) -> None:
     no 5xx, status codes, content types, headers and bodies as the spec says, invalid data
     refused, valid data accepted, a missing header or a wrong method refused, auth not
     ignored), on SLOW_EXAMPLES examples per operation plus its coverage phase. Valid data
-    refused is no violation only for a rule of BEYOND_THE_SCHEMA, each counted."""
+    refused is no violation only for the service's limits and the rules of
+    BEYOND_THE_SCHEMA, each counted."""
     SEEN[case.operation.label] += 1
     case.call_and_validate(
         base_url=served,
