@@ -372,39 +372,44 @@ class Scheduler:
             if item is None:
                 return
             self.on_change(self)
+            if isinstance(item, _Interactive):
+                self._run_interactive(item, renderer, index)
+                continue
             t0 = self.clock()
             try:
-                if isinstance(item, _Interactive):
-                    self._run_interactive(item, renderer, index, t0)
-                else:
-                    try:
-                        item.fn(renderer, index)
-                    except Exception:
-                        log.exception("batch item %s failed outside its own handling", item.key)
+                item.fn(renderer, index)
+            except Exception:
+                log.exception("batch item %s failed outside its own handling", item.key)
             finally:
-                run_s = self.clock() - t0
                 with self._cond:
-                    if isinstance(item, _Interactive):
-                        self.running -= 1
-                        self._mean_run_s = 0.8 * self._mean_run_s + 0.2 * run_s
-                    else:
-                        self._busy.discard(item.key)
-                        self.batch_running -= 1
-                        self._mean_batch_s = 0.8 * self._mean_batch_s + 0.2 * run_s
+                    self._busy.discard(item.key)
+                    self.batch_running -= 1
+                    self._mean_batch_s = 0.8 * self._mean_batch_s + 0.2 * (self.clock() - t0)
                     self._cond.notify_all()
                 self.on_change(self)
 
-    def _run_interactive(
-        self, item: _Interactive[Any], renderer: RendererLike, index: int, t0: float
-    ) -> None:
+    def _run_interactive(self, item: _Interactive[Any], renderer: RendererLike, index: int) -> None:
+        t0 = self.clock()
         item.deadline = Deadline(at=t0 + item.budget_s, clock=self.clock)
-        if not item.started.set_running_or_notify_cancel():
+        outcome: BaseException | None = None
+        result: Any = None
+        if item.started.set_running_or_notify_cancel():
+            item.started.set_result((index, t0))
+            try:
+                result = item.fn(renderer, item.deadline)
+            except BaseException as exc:  # noqa: BLE001 - handed to the waiting request
+                outcome = exc
+        # the device is free before the request hears back: whoever the answer wakes sees
+        # the scheduler's counts without this render
+        with self._cond:
+            self.running -= 1
+            self._mean_run_s = 0.8 * self._mean_run_s + 0.2 * (self.clock() - t0)
+            self._cond.notify_all()
+        self.on_change(self)
+        if item.done.done():
             return
-        item.started.set_result((index, t0))
-        try:
-            result = item.fn(renderer, item.deadline)
-        except BaseException as exc:  # noqa: BLE001 - handed to the waiting request
-            item.done.set_exception(exc)
+        if outcome is not None:
+            item.done.set_exception(outcome)
         else:
             item.done.set_result(result)
 

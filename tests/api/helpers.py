@@ -28,6 +28,7 @@ TEST_LIMITS: dict[str, Any] = {
     "max_mesh_file_bytes": 8192,
     "max_body_bytes": 32768,
     "max_scene_bytes": 16384,
+    "max_mesh_upload_bytes": 256 << 20,
 }
 
 #: FIELD.md's minimal document at 32x24 and a coarse grid.

@@ -57,10 +57,10 @@ def test_a_track_pointer_deeper_than_any_scene_member_is_a_422(client: TestClien
     body = _refused(client.post("/v1/jobs", json=doc), "animate.tracks.0.path")
     assert body["limit"] == MAX_POINTER_DEPTH
     assert body["errors"][0]["type"] == "pointer_too_deep"
-    # one token under the limit is no scene member either: the frame's own 422
+    # one token under the limit is no scene member either: a 422 at the track that names it
     doc["animate"]["tracks"][0]["path"] = "/a" * MAX_POINTER_DEPTH
     r = client.post("/v1/jobs", json=doc)
-    assert r.status_code == 422 and r.json()["field"].startswith("frames.0"), r.text
+    assert r.status_code == 422 and r.json()["field"] == "animate.tracks.0.path", r.text
     _no_jobs(client)
 
 

@@ -180,9 +180,13 @@ def test_a_track_pointer_is_bounded_in_depth() -> None:
     (err,) = info.value.errors()
     assert err["loc"] == ("animate", "tracks", 0, "path")
     assert err["type"] == "pointer_too_deep" and err["ctx"]["max_length"] == MAX_POINTER_DEPTH
-    deep = _job(animate={"count": 2, "tracks": [
-        {"path": "/a" * MAX_POINTER_DEPTH, "from": 0, "to": 1}]})
-    assert len(deep.patches()) == 2  # builds and merges; the scene model refuses the member
+    # one token under the limit is no scene member: refused at the track, naming the members
+    with pytest.raises(ValidationError) as info:
+        _job(animate={"count": 2, "tracks": [
+            {"path": "/a" * MAX_POINTER_DEPTH, "from": 0, "to": 1}]})
+    (err,) = info.value.errors()
+    assert err["loc"] == ("animate", "tracks", 0, "path")
+    assert err["type"] == "unknown_member"
 
 
 @pytest.mark.parametrize(
