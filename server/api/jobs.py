@@ -60,7 +60,7 @@ from ..jobs.model import (
     JobDocument,
     WorkLimit,
 )
-from ..jobs.states import FrameState, JobState
+from ..jobs.states import JOB_TERMINAL, FrameState, JobState
 from ..render.estimate import Estimate, estimate
 from ..render.exr import decode_exr
 from ..render.lattice import LADDER_STEPS
@@ -95,7 +95,6 @@ router = APIRouter(prefix="/v1", tags=["jobs"], dependencies=[Authorized])
 
 T = TypeVar("T")
 
-TERMINAL = frozenset({JobState.done, JobState.failed, JobState.canceled})
 
 #: what a job id looks like; anything else is answered 404 without asking the store
 _JOB_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -877,7 +876,7 @@ async def _frame_parts(
                 data,
                 boundary,
             )
-        if view.state in TERMINAL and all(
+        if view.state in JOB_TERMINAL and all(
             f.frame in sent for f in view.frames if f.state is FrameState.done
         ):
             state = view.state.value
@@ -969,7 +968,7 @@ async def _event_stream(svc: Service, job_id: str, after: int) -> AsyncIterator[
             # Every state change appends an event in the same transaction: a terminal job
             # with nothing after the cursor has had its terminal event sent.
             view = await _call(lambda: svc.jobs.get(job_id, frames=False))
-            if view.state in TERMINAL:
+            if view.state in JOB_TERMINAL:
                 news = await _call(svc.jobs.events, job_id, after)
                 if not news:
                     return
@@ -1017,7 +1016,7 @@ async def stream_job_events(
 )
 async def cancel_job(job_id: JobId, response: Response, svc: ServiceDep) -> Job:
     view = await _get(svc, job_id, frames=False)
-    if view.state in TERMINAL:
+    if view.state in JOB_TERMINAL:
         response.status_code = 200
         return job_resource(await _get(svc, job_id))
     try:

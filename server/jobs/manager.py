@@ -57,6 +57,7 @@ from .backend import Backend, FrameReport, FrameTask, frame_output
 from .meshstore import MESHES_DIR, MeshInfo, MeshInUse, MeshMissing, MeshStore
 from .model import JobDocument, check_frames, merge_patch
 from .states import (
+    JOB_TERMINAL,
     TERMINAL,
     FrameState,
     FrameStatus,
@@ -376,7 +377,7 @@ class JobManager:
         revoke: list[str] = []
         with self._lock:
             job = self._job(job_id)
-            if self._state_of(job) in FINISHED:
+            if self._state_of(job) in JOB_TERMINAL:
                 return self._view(job_id, frames=True)
             now = self.clock()
             with self._changing(job):
@@ -454,7 +455,7 @@ class JobManager:
             out = []
             for job_id in self._store.mesh_jobs(mesh_id):
                 job = self._store.job(job_id)
-                if job is not None and self._state_of(job) not in FINISHED:
+                if job is not None and self._state_of(job) not in JOB_TERMINAL:
                     out.append(job_id)
             return out
 
@@ -579,7 +580,7 @@ class JobManager:
             if after is not before:
                 now = self.clock()
                 self._event(job.id, "job", {"state": after.value}, now)
-                if after in FINISHED:
+                if after in JOB_TERMINAL:
                     self._store.update_job(job.id, finished_at=now)
                 elif now_job.finished_at is not None:
                     self._store.update_job(job.id, finished_at=None)
@@ -850,8 +851,6 @@ _REPORT_EVENTS = {
     "lost": "lose",
     "requeued": "requeue",  # the backend's loss, not the render's: no failure counted
 }
-#: job states after which nothing runs any more
-FINISHED = frozenset({JobState.done, JobState.failed, JobState.canceled})
 
 
 def document_hash(document: dict[str, Any]) -> str:

@@ -44,6 +44,8 @@ class JobState(StrEnum):
 
 
 TERMINAL = frozenset({FrameState.done, FrameState.failed, FrameState.canceled})
+#: job states a job does not leave but by a retry
+JOB_TERMINAL = frozenset({JobState.done, JobState.failed, JobState.canceled})
 
 #: default number of failed tries before a frame is failed (the service setting overrides it)
 MAX_FAILURES = 3
