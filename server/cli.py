@@ -10,7 +10,7 @@ import logging
 import logging.config
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from pydantic import ValidationError
@@ -48,7 +48,7 @@ def serve(
     from .app import create_app
     from .settings import Settings, SettingsFileError
 
-    overrides = {
+    overrides: dict[str, Any] = {
         k: v
         for k, v in {
             "host": host, "port": port, "settings_file": settings_file, "log_level": log_level,
@@ -126,7 +126,7 @@ def openapi_text() -> str:
 
     with tempfile.TemporaryDirectory() as data:
         # building the schema touches no device and opens no job store
-        api = create_app(Settings(warmup=False, data_dir=data), renderers=[object()])  # type: ignore[list-item]
+        api = create_app(Settings(warmup=False, data_dir=Path(data)), renderers=[object()])  # type: ignore[list-item]
         doc = json.loads(json.dumps(api.openapi()))
     return OPENAPI_HEADER + yaml.safe_dump(doc, sort_keys=False, width=100, allow_unicode=True)
 

@@ -23,7 +23,7 @@ import logging
 import os
 import socket
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from pydantic import ValidationError
@@ -88,7 +88,7 @@ def worker_command(
     from .jobs import farm
     from .settings import Settings, SettingsFileError
 
-    overrides = {
+    overrides: dict[str, Any] = {
         k: v
         for k, v in {
             "redis_url": redis_url,

@@ -14,6 +14,7 @@ spooled to disk and a client's file name is never used for anything.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, cast
 
 from fastapi import Request
 from python_multipart.exceptions import MultipartParseError
@@ -185,7 +186,7 @@ class _PartCollector:
 async def _read_multipart(request: Request, boundary: bytes, limits: BodyLimits) -> SceneUpload:
     collector = _PartCollector(limits)
     try:
-        parser = MultipartParser(boundary, collector.callbacks())
+        parser = MultipartParser(boundary, cast(Any, collector.callbacks()))
     except Exception:
         raise ApiError(400, "bad_request", "the multipart boundary is not acceptable") from None
     total = 0

@@ -668,10 +668,12 @@ class RQBackend:
             self._emit(_report(w.task, "failed", w.worker, error))
         for w in lost:
             self._emit(_report(w.task, "lost", w.worker, f"lease of worker {w.worker!r} ran out"))
-        for w, st in vanished:
-            log.warning("frame %s: its RQ job is %s and no worker reported on it", w.task.key, st)
+        for w, rq_state in vanished:
+            log.warning(
+                "frame %s: its RQ job is %s and no worker reported on it", w.task.key, rq_state
+            )
             self._emit(_report(w.task, "started", "", None))
-            self._emit(_report(w.task, "lost", "", f"the RQ job is {st} with no report"))
+            self._emit(_report(w.task, "lost", "", f"the RQ job is {rq_state} with no report"))
         for w, why in requeue:
             log.warning("frame %s goes back to the queue, uncharged: %s", w.task.key, why)
             self._ask_stop(w.task.key, "1")  # a worker that still has it need not finish it

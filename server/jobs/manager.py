@@ -35,6 +35,7 @@ Events (``Event.type``, ``Event.data``; ``frame`` is always the frame's number):
 
 from __future__ import annotations
 
+import builtins
 import functools
 import hashlib
 import json
@@ -333,7 +334,7 @@ class JobManager:
                     idempotency_key=idempotency_key,
                     doc_hash=digest,
                     document=json.dumps(document, separators=(",", ":")),
-                    frames=frames,
+                    frames=list(frames),
                     first_frame=doc.first_frame,
                     meshes=meshes,
                 )
@@ -392,8 +393,8 @@ class JobManager:
             for key in [k for k in self._dispatched if k[0] == job_id]:
                 revoke.append(self._dispatched.pop(key).key)
             revoke += [v for k, v in self._running.items() if k[0] == job_id]
-        for key in revoke:
-            self._revoke(key)
+        for task_key in revoke:
+            self._revoke(task_key)
         log.info("job %s: cancel asked (%d tasks revoked)", job_id, len(revoke))
         return self.get(job_id)
 
@@ -495,14 +496,14 @@ class JobManager:
             raise FrameNotReady(frame, row.status.state)
         return self.storage_root / frame_output(job_id, frame)
 
-    def events(self, job_id: str, after: int = 0) -> list[Event]:
+    def events(self, job_id: str, after: int = 0) -> builtins.list[Event]:
         """The job's events with id > after, oldest first."""
         with self._lock:
             self._job(job_id)
             rows = self._store.events(job_id, after)
         return [Event(r.id, r.job_id, r.type, r.data, r.at) for r in rows]
 
-    def wait(self, job_id: str, after: int, timeout: float) -> list[Event]:
+    def wait(self, job_id: str, after: int, timeout: float) -> builtins.list[Event]:
         """Blocks (a thread, not the event loop) until the job has events after ``after`` or
         ``timeout`` passes; the events (maybe none). JobNotFound if the job does not exist
         when called; an empty list if it is deleted (or the manager stops) while waiting."""
@@ -539,7 +540,9 @@ class JobManager:
         rows = self._store.frames(job_id) if frames else []
         return self._view_of(job, self._store.counts(job_id), rows)
 
-    def _view_of(self, job: JobRow, counts: dict[FrameState, int], rows: list[FrameRow]) -> JobView:
+    def _view_of(
+        self, job: JobRow, counts: dict[FrameState, int], rows: builtins.list[FrameRow]
+    ) -> JobView:
         counts = {s: counts.get(s, 0) for s in FrameState}
         done = counts[FrameState.done]
         left = counts[FrameState.queued] + counts[FrameState.running]

@@ -126,7 +126,8 @@ def _integer_field(parts: list[str]) -> bool:
     from the scene model's field types; False for anything else, unknown members included."""
     model: Any = Scene
     for i, part in enumerate(parts):
-        info = model.model_fields.get(part) if isinstance(model, type) else None
+        fields = getattr(model, "model_fields", None) if isinstance(model, type) else None
+        info = fields.get(part) if isinstance(fields, dict) else None
         if info is None:
             return False
         options = typing.get_args(info.annotation) or (info.annotation,)
@@ -623,7 +624,8 @@ class FrameChecker:
         except ValidationError:
             return _BAD, key, info
         if stub:
-            value = base.model_copy(update={"radius": value.radius, "strength": value.strength})
+            pts: Any = value
+            value = base.model_copy(update={"radius": pts.radius, "strength": pts.strength})
         if len(text) <= _CACHE_TEXT:
             self._cache[(name, digest)] = value
             while len(self._cache) > _CACHE_ENTRIES:

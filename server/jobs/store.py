@@ -166,13 +166,19 @@ def _job(row: tuple[Any, ...]) -> JobRow:
 def _frame(row: tuple[Any, ...]) -> FrameRow:
     (job_id, frame, state, attempts, failures, error, cancel, dispatches, *rest) = row
     status = FrameStatus(FrameState(state), attempts, failures, bool(cancel), error)
-    *times, stats, patch, spec = rest
+    started_at, finished_at, worker, render_s, total_s, nbytes, sha256, stats, patch, spec = rest
     return FrameRow(
         job_id,
         frame,
         status,
         dispatches,
-        *times,
+        started_at,
+        finished_at,
+        worker,
+        render_s,
+        total_s,
+        nbytes,
+        sha256,
         json.loads(stats) if stats else None,
         patch,
         spec,
