@@ -179,10 +179,6 @@ class Scheduler:
         self._mean_batch_s = 1.0
 
     # ------------------------------------------------------------------ life cycle
-    @property
-    def started(self) -> bool:
-        return self._stop is not None
-
     def start(self) -> None:
         """Starts one thread per renderer. A stopped scheduler may be started again (an app's
         second lifespan); a thread of the last start still in a kernel exits when it returns."""
