@@ -322,13 +322,7 @@ def _not_found(job_id: str) -> ApiError:
     return ApiError(404, "not_found", f"no job {shown!r}", field="job_id")
 
 
-def _check_id(job_id: str) -> None:
-    if not _JOB_ID.match(job_id):
-        raise _not_found(job_id)
-
-
 async def _get(svc: Service, job_id: str, *, frames: bool = True) -> JobView:
-    _check_id(job_id)
     try:
         return await _call(lambda: svc.jobs.get(job_id, frames=frames))
     except JobNotFound:
@@ -1034,7 +1028,6 @@ async def cancel_job(job_id: JobId, response: Response, svc: ServiceDep) -> Job:
     responses=RETRY_RESPONSES,
 )
 async def retry_job(job_id: JobId, svc: ServiceDep) -> Job:
-    _check_id(job_id)
     try:
         return job_resource(await _call(svc.jobs.retry, job_id))
     except JobNotFound:
@@ -1056,7 +1049,6 @@ async def retry_job(job_id: JobId, svc: ServiceDep) -> Job:
     responses=DELETE_RESPONSES,
 )
 async def delete_job(job_id: JobId, svc: ServiceDep) -> Response:
-    _check_id(job_id)
     try:
         await _call(svc.jobs.delete, job_id)
     except JobNotFound:
