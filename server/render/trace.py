@@ -338,27 +338,36 @@ def edge_pixels(ch: dict[str, np.ndarray], scene: Scene) -> np.ndarray:
     both are covered and their Z differ by more than AA_DEPTH_SLOPE times the pixels'
     footprint at that depth (2 tan(fov_y / 2) / H per pixel of distance, times Z), or N is
     rendered and their normals turn by more than AA_NORMAL_DEG: both are marked."""
-    a = ch["A"] > 0.0
-    z = ch["Z"].astype(np.float64)
-    h, w = a.shape
-    normals = np.stack([ch[f"N.{c}"] for c in "XYZ"], axis=-1) if "N.X" in ch else None
+    covered = ch["A"] > 0.0
+    h, w = covered.shape
+    edge = np.zeros((h, w), dtype=bool)
+    rows, cols = np.flatnonzero(covered.any(axis=1)), np.flatnonzero(covered.any(axis=0))
+    if rows.size == 0:
+        return edge
+    # every marked pixel is covered or next to a covered one: the work is done on that window
+    win = (slice(max(rows[0] - 1, 0), rows[-1] + 2), slice(max(cols[0] - 1, 0), cols[-1] + 2))
+    a, z, out = covered[win], ch["Z"][win], edge[win]
+    normals = (
+        np.stack([ch[f"N.{c}"][win] for c in "XYZ"], axis=-1) if "N.X" in ch else None
+    )
     foot = 2.0 * math.tan(math.radians(scene.camera.fov_y_deg) / 2.0) / h
     cos_max = math.cos(math.radians(AA_NORMAL_DEG))
-    edge = np.zeros((h, w), dtype=bool)
+    wh, ww = a.shape
     for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
         # pairs (p, q = p + (dy, dx)), each pair once; both ends are marked
-        ps = (slice(0, h - dy), slice(max(0, -dx), w - max(0, dx)))
-        qs = (slice(dy, h), slice(max(0, dx), w + min(0, dx)))
+        ps = (slice(0, wh - dy), slice(max(0, -dx), ww - max(0, dx)))
+        qs = (slice(dy, wh), slice(max(0, dx), ww + min(0, dx)))
         ap, aq = a[ps], a[qs]
         both = ap & aq
-        zp, zq = z[ps], z[qs]
-        reach = AA_DEPTH_SLOPE * foot * math.hypot(dx, dy)
-        e = (ap != aq) | (both & (np.abs(zp - zq) > reach * np.minimum(np.abs(zp), np.abs(zq))))
+        # Z > 0 wherever covered (t >= 0 along a ray within 90 degrees of the view axis)
+        reach = np.float32(AA_DEPTH_SLOPE * foot * math.hypot(dx, dy))
+        e = np.abs(z[ps] - z[qs]) > reach * np.minimum(z[ps], z[qs])
         if normals is not None:
-            cos = np.sum(normals[ps].astype(np.float64) * normals[qs], axis=-1)
-            e |= both & (cos < cos_max)
-        edge[ps] |= e
-        edge[qs] |= e
+            e |= np.einsum("...k,...k->...", normals[ps], normals[qs]) < cos_max
+        e &= both
+        e |= ap != aq
+        out[ps] |= e
+        out[qs] |= e
     return edge
 
 
