@@ -17,11 +17,13 @@ renders in milliseconds:
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
@@ -39,7 +41,7 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from tests.api.helpers import SCENE, api_settings, served_in_thread
+from tests.api.helpers import SCENE, api_settings, obj_bytes, served_in_thread
 
 from .conftest import SPEC_PATH
 
@@ -163,17 +165,12 @@ BEYOND_THE_SCHEMA = (
 #: them; a 413 payload_too_large or 422 limit_exceeded names the limit
 LIMITS = "service limits"
 
-#: Violations found and not fixed yet: each excused here is counted and has a strict xfail test
-#: below that turns into a failure once it is fixed (then its entry goes)
-KNOWN_VIOLATIONS = (
-    BeyondTheSchema(
-        "integral numbers for integers",
-        "JSON Schema's integer is any number with a zero fraction (32.0 is one), but the "
-        "routes validate in pydantic's strict mode, which takes only 32 for an int: "
-        "test_an_integral_number_is_an_integer",
-        lambda op, e: e.get("type") == "int_type",
-    ),
-)
+#: Violations found and not fixed yet, each counted (it had a failing test of its own): none.
+#: (32.0 for an integer was one: api/admission.py's integral_numbers)
+KNOWN_VIOLATIONS: tuple[BeyondTheSchema, ...] = ()
+
+#: requests the HTTP server refused before the app (not the app's answers)
+MALFORMED_HTTP = "malformed HTTP, refused by uvicorn"
 
 #: what the slow run saw: examples per operation, and the excused rejections per rule
 SEEN: Counter[str] = Counter()
@@ -222,7 +219,7 @@ def served(pocl: Renderer) -> Iterator[str]:
     print(f"\nschemathesis: {sum(SEEN.values())} cases over {len(SEEN)} operations")
     for label, n in sorted(SEEN.items()):
         print(f"  {n:6d}  {label}")
-    for name in (LIMITS, *(rule.name for rule in BEYOND_THE_SCHEMA)):
+    for name in (LIMITS, *(rule.name for rule in BEYOND_THE_SCHEMA), MALFORMED_HTTP):
         print(f"  excused, {name}: {EXCUSED[name]}")
     for rule in KNOWN_VIOLATIONS:
         print(f"  KNOWN VIOLATION, {rule.name}: {EXCUSED[rule.name]}")
@@ -245,27 +242,61 @@ def test_api_under_every_check(case: schemathesis.Case, served: str) -> None:
     refused is no violation only for the service's limits and the rules of
     BEYOND_THE_SCHEMA, each counted."""
     SEEN[case.operation.label] += 1
-    case.call_and_validate(
-        base_url=served,
-        timeout=60,
+    response = case.call(base_url=served, timeout=60)
+    if response.status_code == 400 and "x-request-id" not in response.headers:
+        # uvicorn refused a message it could not parse (a header name schemathesis made up
+        # with a ';' in it): the app, which gives every answer an X-Request-Id, never saw it
+        EXCUSED[MALFORMED_HTTP] += 1
+        return
+    case.validate_response(
+        response,
         excluded_checks=[positive_data_acceptance],
         additional_checks=[valid_data_is_accepted],
+        transport_kwargs={"base_url": served, "timeout": 60},
     )
 
 
-@pytest.mark.xfail(strict=True, reason="KNOWN_VIOLATIONS: strict validation refuses 32.0")
+_AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
 @pytest.mark.parametrize(
     ("path", "doc"),
     [
         ("/v1/render/check", {**SCENE, "camera": {**SCENE["camera"], "width": 32.0}}),
+        ("/v1/render/check", {**SCENE, "render": {"grid": {"resolution": 2.4e1}}}),
         ("/v1/jobs", {"scene": SCENE, "frames": [{}], "priority": 1.0}),
+        ("/v1/jobs", {"scene": SCENE, "frames": [{"camera": {"height": 24.0}}]}),
+        ("/v1/jobs", {"scene": SCENE, "animate": {"count": 2.0}}),
     ],
-    ids=["render-camera-width", "job-priority"],
+    ids=["render-width", "render-resolution-1e", "job-priority", "job-frame-height", "count"],
 )
 def test_an_integral_number_is_an_integer(session: Any, path: str, doc: dict[str, Any]) -> None:
-    """openapi.yaml says integer, and JSON Schema's integer takes 32.0 (schemathesis sends
-    such numbers as valid data); the service must too."""
-    r = session.post(
-        f"http://localhost{path}", json=doc, headers={"Authorization": f"Bearer {TOKEN}"}
-    )
+    """openapi.yaml says integer, and JSON Schema's integer takes 32.0 (schemathesis sent
+    such numbers as valid data, and strict validation refused them); the service does too."""
+    r = session.post(f"http://localhost{path}", json=doc, headers=_AUTH)
     assert r.status_code in (200, 201), r.text
+    if path == "/v1/jobs":
+        assert session.delete(r.headers["location"], headers=_AUTH).status_code == 204
+
+
+def test_an_integral_number_is_an_integer_beside_a_mesh_file(session: Any) -> None:
+    doc = {**SCENE, "camera": {**SCENE["camera"], "width": 32.0}}
+    files = {
+        "scene": ("scene.json", json.dumps(doc), "application/json"),
+        "mesh": ("m.obj", obj_bytes(np.array([[-0.4, 0, 0], [0.4, 0, 0]])), "text/plain"),
+    }
+    r = session.post("http://localhost/v1/render/check", files=files, headers=_AUTH)
+    assert r.status_code == 200 and r.json()["width"] == 32, r.text
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{"width": 32.5}, {"width": "32"}, {"width": True}, {"width": 1e300}],
+    ids=["fraction", "string", "bool", "huge"],
+)
+def test_an_integer_is_still_a_number_with_no_fraction(
+    session: Any, change: dict[str, Any]
+) -> None:
+    doc = {**SCENE, "camera": {**SCENE["camera"], **change}}
+    r = session.post("http://localhost/v1/render/check", json=doc, headers=_AUTH)
+    assert r.status_code == 422 and r.json()["field"] == "camera.width", r.text
