@@ -100,13 +100,16 @@ inline im_ray_t im_camera_ray(float2 s, int width, int height, float4 cam_o, flo
 
 /* Writes output `pix`: a hit at t (t < 0: a miss). */
 #define IM_WRITE_PIXEL(fld, r, t, cost)                                                        \
+    IM_WRITE_PIXEL_N(fld, r, t, cost, im_normal(&(fld), p_, (r).d))
+/* ... with the normal at the hit point p_ given by the expression `normal` */
+#define IM_WRITE_PIXEL_N(fld, r, t, cost, normal)                                              \
     do {                                                                                       \
         float3 n_ = (float3)(0.0f), p_ = (float3)(0.0f);                                       \
         float4 rgba_ = (float4)(0.0f);                                                         \
         float z_ = z_background;                                                              \
         if ((t) >= 0.0f) {                                                                     \
             p_ = im_at(r, t);                                                                  \
-            n_ = im_normal(&(fld), p_, (r).d);                                                 \
+            n_ = (normal);                                                                     \
             rgba_ = im_shade(n_, (r).d, light.xyz);                                            \
             z_ = (t) * dot((r).d, cam_f.xyz);                                                  \
         }                                                                                      \
@@ -208,12 +211,12 @@ __kernel void im_alive_bricks(__global const float *corners, const int n, __glob
 /* A crossing at th, the ray having been on side `before` until then: moved to the true field's
  * root, or -1 when that search finds the crossing spurious. */
 inline float im_grid_hit(const im_field_t *fld, im_ray_t r, float th, int before, float cell,
-                         float t_min, int refine_iters, int *cost)
+                         float t_min, int refine_iters, float4 *gn, int *cost)
 {
     if (refine_iters == 0)
         return th;
     return im_refine_true(fld, r, th, before, IM_SEARCH_STEP * cell, t_min, refine_iters,
-                          IM_REFINE_TOL * cell, cost);
+                          IM_REFINE_TOL * cell, gn, cost);
 }
 
 #if IM_NO_MISS
@@ -243,13 +246,13 @@ __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const i
  * segment tracing, or -1 with *in F's side at tb. A side of F at ta other than the one the ray
  * carries (*in, -1: not known yet) is a crossing on the entry face, refined around it. */
 inline float im_grid_trace(const im_field_t *fld, im_ray_t r, float ta, float tb, int *in,
-                           float cell, float t_min, int refine_iters, int *cost)
+                           float cell, float t_min, int refine_iters, float4 *gn, int *cost)
 {
     float ga = im_g(fld, r, ta);
     ++*cost;
     int side = ga > 0.0f;
     if (*in >= 0 && side != *in) {
-        float t = im_grid_hit(fld, r, ta, *in, cell, t_min, max(refine_iters, 1), cost);
+        float t = im_grid_hit(fld, r, ta, *in, cell, t_min, max(refine_iters, 1), gn, cost);
         if (t >= 0.0f) return t;
     }
     *in = side;
@@ -271,13 +274,13 @@ inline float im_range8(const float c[8])
  * which may be on the wrong side after a spurious crossing: then F brackets nothing). One field
  * evaluation when F stays on the ray's side. */
 inline float im_grid_graze(const im_field_t *fld, im_ray_t r, float tp, int before, float cell,
-                           float t_min, int refine_iters, int *cost)
+                           float t_min, int refine_iters, float4 *gn, int *cost)
 {
     ++*cost;
     if ((im_g(fld, r, tp) > 0.0f) == before)
         return -1.0f;
     return im_refine_true(fld, r, tp, before, IM_SEARCH_STEP * cell, t_min,
-                          max(refine_iters, 1), IM_REFINE_TOL * cell, cost);
+                          max(refine_iters, 1), IM_REFINE_TOL * cell, gn, cost);
 }
 
 /* The grid method, one work-item per pixel of rows [row0, row0 + global_size(1)).
@@ -300,6 +303,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
     const float inv_cell = 1.0f / cell;
     float t0 = t_near, t1 = t_far, hit = -1.0f;
     int cost = 0;
+    float4 gn = (float4)(0.0f); /* grad F at the hit, when its refinement had it (w = 1) */
     if (im_clip_box(r, (float3)(0.0f), convert_float3(bdims.xyz) * bsize, &t0, &t1)) {
         im_dda_t bd;
         int3 blo = (int3)(0), bhi = bdims.xyz - 1;
@@ -312,7 +316,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                 /* a brick without a stored corner is all on one side */
                 int side = slot == IM_SLOT_INSIDE;
                 if (in >= 0 && side != in)
-                    hit = im_grid_hit(&fld, r, bd.t, in, cell, t0, refine_iters, &cost);
+                    hit = im_grid_hit(&fld, r, bd.t, in, cell, t0, refine_iters, &gn, &cost);
                 in = side;
             } else if (tb_out > bd.t) {
                 __global const float *bc = corners + (size_t)slot * IM_BRICK_CORNERS;
@@ -334,7 +338,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                             int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
                             if (in >= 0 && side != in) {
                                 hit = im_grid_hit(&fld, r, cd.t, in, cell, t0, refine_iters,
-                                                  &cost);
+                                                  &gn, &cost);
                                 if (hit >= 0.0f) break;
                             }
                             in = side;
@@ -342,7 +346,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                             /* alive or maybe: F itself, with Lipschitz-safe steps; the ray's
                              * side is F's own, proven at every cell it passed */
                             hit = im_grid_trace(&fld, r, cd.t, tc_out, &in, cell, t0,
-                                                refine_iters, &cost);
+                                                refine_iters, &gn, &cost);
                             if (hit >= 0.0f) break;
                         }
 #else
@@ -369,11 +373,11 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                                      * differs from it by the interpolation error, may cross */
                                     if (near >= 0.0f && gap < IM_GRAZE * im_range8(c))
                                         hit = im_grid_graze(&fld, r, mix(cd.t, tc_out, near), in,
-                                                            cell, t0, refine_iters, &cost);
+                                                            cell, t0, refine_iters, &gn, &cost);
                                     break;
                                 }
                                 hit = im_grid_hit(&fld, r, mix(cd.t, tc_out, x), in, cell, t0,
-                                                  refine_iters, &cost);
+                                                  refine_iters, &gn, &cost);
                                 if (hit >= 0.0f) break;
                                 /* spurious: the ray goes on, now on the interpolant's other side */
                                 in = !in;
@@ -385,7 +389,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                             int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
                             if (in >= 0 && side != in) {
                                 hit = im_grid_hit(&fld, r, cd.t, in, cell, t0, refine_iters,
-                                                  &cost);
+                                                  &gn, &cost);
                                 if (hit >= 0.0f) break;
                             }
                             in = side;
@@ -399,7 +403,8 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
             if (hit >= 0.0f || tb_out >= t1 || !im_dda_step(&bd, blo, bhi)) break;
         }
     }
-    IM_WRITE_PIXEL(fld, r, hit, cost);
+    IM_WRITE_PIXEL_N(fld, r, hit, cost,
+                     gn.w > 0.0f ? im_normal_of(gn.xyz, r.d) : im_normal(&fld, p_, r.d));
 }
 
 #elif IM_METHOD == IM_METHOD_MARCH

@@ -52,12 +52,11 @@ inline float im_illinois(const im_field_t *fld, im_ray_t r, float a, float b, fl
     return (c >= a && c <= b) ? c : 0.5f * (a + b);
 }
 
-/* g(t) and its slope along the ray, dg/dt = grad F . d (one gradient evaluation). */
-inline float im_g_slope(const im_field_t *fld, im_ray_t r, float t, float *slope)
+/* g(t), grad F there and its slope along the ray, dg/dt = grad F . d (one gradient evaluation). */
+inline float im_g_slope(const im_field_t *fld, im_ray_t r, float t, float3 *grad, float *slope)
 {
-    float3 grad;
-    float f = im_field_grad(fld, im_at(r, t), &grad);
-    *slope = dot(grad, r.d);
+    float f = im_field_grad(fld, im_at(r, t), grad);
+    *slope = dot(*grad, r.d);
     return f - fld->threshold;
 }
 
@@ -66,21 +65,23 @@ inline float im_g_slope(const im_field_t *fld, im_ray_t r, float t, float *slope
  * then the root confirmed by a sign change of g across [x - tol/2, x + tol/2] from `before` to
  * the other side (two evaluations). Returns the secant root of that bracket, or -1 when Newton
  * does not land so (g flat or turning, a step out of reach or backwards, no sign change): the
- * caller's search then runs as if Newton had not been tried, so Newton only ever shortens it. */
+ * caller's search then runs as if Newton had not been tried, so Newton only ever shortens it.
+ * `grad` is grad F at t; *gn becomes (grad F, 1) at the last point Newton evaluated when that
+ * is within a few tolerances of the root (the hit's normal, one evaluation saved). */
 inline float im_newton_root(const im_field_t *fld, im_ray_t r, float t, float gt, float st,
-                            float dir, int before, float reach, float t_min, float tol,
-                            int *cost)
+                            float3 grad, float dir, int before, float reach, float t_min,
+                            float tol, float4 *gn, int *cost)
 {
-    float x = t, gx = gt, sx = st;
+    float x = t, gx = gt, sx = st, dx = 0.0f;
     for (int k = 0; k < 2; ++k) {
-        float dx = -gx / sx;
+        dx = -gx / sx;
         if (!(fabs(dx) <= reach)) return -1.0f; /* also a zero slope and NaN */
         x += dx;
         if (!((x - t) * dir > -0.5f * tol && fabs(x - t) <= reach) || x < t_min)
             return -1.0f;
         if (fabs(dx) <= 0.5f * tol || k == 1)
             break;
-        gx = im_g_slope(fld, r, x, &sx);
+        gx = im_g_slope(fld, r, x, &grad, &sx);
         ++*cost;
     }
     float a = fmax(x - 0.5f * tol, t_min), b = x + 0.5f * tol;
@@ -88,6 +89,8 @@ inline float im_newton_root(const im_field_t *fld, im_ray_t r, float t, float gt
     *cost += 2;
     if ((ga > 0.0f) != before || (gb > 0.0f) == before)
         return -1.0f;
+    if (fabs(dx) <= 4.0f * tol)
+        *gn = (float4)(grad, 1.0f);
     float denom = gb - ga;
     float c = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);
     return (c >= a && c <= b) ? c : 0.5f * (a + b);
@@ -104,17 +107,20 @@ inline float im_newton_root(const im_field_t *fld, im_ray_t r, float t, float gt
  * ray's start). Returns -1 when F shows no sign change in either window: then the interpolant's
  * crossing is spurious (it overshoots T where F only comes near it). `before` is the sign (1:
  * inside) of the ray before the crossing; the polish stops once the bracket is shorter than `tol`.
- * Newton (im_newton_root) is tried first and the search runs only when it does not land. */
+ * Newton (im_newton_root) is tried first and the search runs only when it does not land; *gn
+ * is then grad F near the root (w = 1), else left as it is. */
 inline float im_refine_true(const im_field_t *fld, im_ray_t r, float t, int before, float step,
-                            float t_min, int iters, float tol, int *cost)
+                            float t_min, int iters, float tol, float4 *gn, int *cost)
 {
     float st;
-    float gt = im_g_slope(fld, r, t, &st);
+    float3 grad;
+    float gt = im_g_slope(fld, r, t, &grad, &st);
     ++*cost;
     float first = (gt > 0.0f) == before ? 1.0f : -1.0f;
     /* Newton, within the search's first steps (the interpolant's root is usually far closer
      * to F's than a cell / 8): 4 evaluations where the search and regula falsi take about 9 */
-    float xn = im_newton_root(fld, r, t, gt, st, first, before, 4.0f * step, t_min, tol, cost);
+    float xn = im_newton_root(fld, r, t, gt, st, grad, first, before, 4.0f * step, t_min, tol,
+                              gn, cost);
     if (xn >= 0.0f)
         return xn;
     for (int pass = 0; pass < 2; ++pass) {
@@ -248,12 +254,10 @@ inline float4 im_shade(float3 n, float3 d, float3 light)
     return (float4)(0.80f * lum, 0.78f * lum, 0.74f * lum, 1.0f);
 }
 
-/* The outward unit normal at p: -grad F / |grad F| (inside is F > T). Where the gradient
- * vanishes or overflows (a singular centre, a flat spot) it falls back to facing the ray. */
-inline float3 im_normal(const im_field_t *fld, float3 p, float3 d)
+/* The outward unit normal -g / |g| of a gradient g of F (inside is F > T). Where g vanishes or
+ * overflows (a singular centre, a flat spot) it falls back to facing the ray, -d. */
+inline float3 im_normal_of(float3 g, float3 d)
 {
-    float3 g;
-    im_field_grad(fld, p, &g);
     float len = length(g);
     if (!(len > 0.0f) || !isfinite(len)) {
         /* rescale before giving up: |g| may overflow float while its direction is fine */
@@ -263,4 +267,12 @@ inline float3 im_normal(const im_field_t *fld, float3 p, float3 d)
         len = length(g);
     }
     return -g / len;
+}
+
+/* The outward unit normal at p, from grad F there. */
+inline float3 im_normal(const im_field_t *fld, float3 p, float3 d)
+{
+    float3 g;
+    im_field_grad(fld, p, &g);
+    return im_normal_of(g, d);
 }

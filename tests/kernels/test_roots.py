@@ -45,7 +45,8 @@ __kernel void t_refine(IM_FIELD_ARGS, const float4 o, const float4 d, __global c
     r.o = o.xyz;
     r.d = d.xyz;
     int cost = 0;
-    out[k] = im_grid_hit(&fld, r, t[k], before, cell, 0.0f, 8, &cost);
+    float4 gn = (float4)(0.0f);
+    out[k] = im_grid_hit(&fld, r, t[k], before, cell, 0.0f, 8, &gn, &cost);
 }
 """
 
