@@ -2519,6 +2519,10 @@ components:
         max_march_steps:
           type: integer
           title: Max March Steps
+        max_sample_rays:
+          type: integer
+          title: Max Sample Rays
+          description: 'pixels x render.samples^2: an antialiased frame''s rays at the most'
         max_mesh_file_bytes:
           type: integer
           title: Max Mesh File Bytes
@@ -2539,6 +2543,7 @@ components:
       - max_vertices
       - max_grid_cells
       - max_march_steps
+      - max_sample_rays
       - max_mesh_file_bytes
       - max_body_bytes
       - max_scene_bytes

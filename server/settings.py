@@ -130,6 +130,11 @@ class Settings(BaseSettings):
     max_march_steps: PositiveInt = Field(
         default=65_536, description="render.march.steps of the march method"
     )
+    max_sample_rays: PositiveInt = Field(
+        default=4_194_304 * 16,
+        description="camera.width * camera.height * render.samples^2: the rays an antialiased "
+        "frame traces where every pixel is refined (a 4096 x 1024 frame at 4 x 4)",
+    )
     max_mesh_file_bytes: PositiveInt = Field(
         default=64 * 1024 * 1024, description="size of an uploaded OBJ/PLY part"
     )
@@ -255,6 +260,7 @@ class Settings(BaseSettings):
             "max_vertices": self.max_vertices,
             "max_grid_cells": self.max_grid_cells,
             "max_march_steps": self.max_march_steps,
+            "max_sample_rays": self.max_sample_rays,
             "max_mesh_file_bytes": self.max_mesh_file_bytes,
             "max_body_bytes": self.max_body_bytes,
             "max_scene_bytes": self.max_scene_bytes,

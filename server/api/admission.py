@@ -143,6 +143,15 @@ def check_cheap_limits(scene: Scene, svc: Service) -> None:
     n = len(scene.mesh.vertices)
     if n > s.max_vertices:
         raise limit_error("mesh.vertices", f"{n} vertices", s.max_vertices, "max_vertices")
+    n = scene.render.samples
+    if n > 1 and pixels * n * n > s.max_sample_rays:
+        raise limit_error(
+            "render.samples",
+            f"camera.width * camera.height * render.samples^2 = {pixels} * {n}^2 = "
+            f"{pixels * n * n} rays (every pixel refined, the frame's worst case)",
+            s.max_sample_rays,
+            "max_sample_rays",
+        )
     if scene.render.method == "march" and scene.render.march.steps > s.max_march_steps:
         raise limit_error(
             "render.march.steps",

@@ -33,11 +33,6 @@ class Service:
     #: streams never take the threads the other routes run on); made by the app's lifespan
     stream_limiter: anyio.CapacityLimiter | None = None
 
-    @property
-    def pool(self) -> Scheduler:
-        """The scheduler, by its old name (health reads it)."""
-        return self.scheduler
-
 
 def get_service(request: Request) -> Service:
     return request.app.state.service

@@ -185,7 +185,7 @@ async def fetch_health(
         ),
     ] = False,
 ) -> Health:
-    pool = svc.pool
+    pool = svc.scheduler
     totals, workers = await anyio.to_thread.run_sync(svc.jobs.frame_totals)
     reasons, full = await anyio.to_thread.run_sync(_reasons, request, svc)
     if strict and reasons:

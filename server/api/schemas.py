@@ -76,6 +76,9 @@ class Limits(_Body):
     max_vertices: int
     max_grid_cells: int
     max_march_steps: int
+    max_sample_rays: int = Field(
+        description="pixels x render.samples^2: an antialiased frame's rays at the most"
+    )
     max_mesh_file_bytes: int
     max_body_bytes: int
     max_scene_bytes: int

@@ -25,6 +25,7 @@ TEST_LIMITS: dict[str, Any] = {
     "max_vertices": 64,
     "max_grid_cells": 40**3,
     "max_march_steps": 1024,
+    "max_sample_rays": 32 * 24 * 16,
     "max_mesh_file_bytes": 8192,
     "max_body_bytes": 32768,
     "max_scene_bytes": 16384,

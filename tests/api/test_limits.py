@@ -88,6 +88,16 @@ def test_pixels_over_the_limit(client: TestClient) -> None:
     assert "4800 pixels" in body["message"]
 
 
+def test_sample_rays_over_the_limit(client: TestClient) -> None:
+    """An antialiased frame is bounded by its worst case, every pixel refined: 32 x 24 pixels
+    at 4 x 4 fit the 32 x 24 x 16 rays of the test limit, at 5 x 5 they do not."""
+    assert client.post("/v1/render/check", json=scene(**{"render.samples": 4})).status_code == 200
+    body = _error(client.post("/v1/render", json=scene(**{"render.samples": 5})), 422,
+                  "limit_exceeded", "render.samples")
+    assert body["limit"] == TEST_LIMITS["max_sample_rays"]
+    assert body["setting"] == "max_sample_rays" and "19200 rays" in body["message"]
+
+
 def test_vertices_over_the_limit(client: TestClient) -> None:
     verts = [[0.01 * i, 0, 0] for i in range(TEST_LIMITS["max_vertices"] + 1)]
     body = _error(client.post("/v1/render", json=scene(**{"mesh.vertices": verts})), 422,

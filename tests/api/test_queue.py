@@ -96,7 +96,7 @@ class Stubborn:
 async def test_a_full_queue_answers_503_with_retry_after(make_app, pocl: Renderer) -> None:
     gated = Gated(pocl)
     app = make_app(renderers=[gated], queue_size=1)
-    pool = app.state.service.pool
+    pool = app.state.service.scheduler
     async with serving(app) as c:
         first = asyncio.create_task(c.post("/v1/render", json=SCENE))
         await until(lambda: gated.entered == 1)
@@ -151,7 +151,7 @@ async def test_a_render_over_budget_is_stopped_by_the_engine(make_app) -> None:
             assert body["code"] == "render_timeout"
             assert body["setting"] == "render_timeout_s" and body["limit"] == 1e-6
             assert "stopped" in body["message"]
-        assert app.state.service.pool.running == 0
+        assert app.state.service.scheduler.running == 0
         assert 'isomarch_renders_total{outcome="timeout"} 2.0' in (await c.get("/metrics")).text
 
 
@@ -174,7 +174,7 @@ async def test_a_kernel_that_overruns_the_grace_is_abandoned(make_app, pocl: Ren
     while that render is still held; the device comes back only when the render returns."""
     stubborn = Stubborn(pocl)
     app = make_app(renderers=[stubborn], render_timeout_s=0.1, render_grace_s=0.1)
-    pool = app.state.service.pool
+    pool = app.state.service.scheduler
     async with serving(app) as c:
         try:
             r = await c.post("/v1/render", json=scene(**{"camera.width": 31}))
