@@ -168,6 +168,19 @@ MUTANTS: list[Mutant] = [
         why="im_lipschitz: a bound a quarter of the slope lets segment tracing step over a "
         "crossing",
     ),
+    Mutant(
+        name="newton-unconfirmed",
+        file="kernels/im_trace.cl",
+        original="    if ((ga > 0.0f) != before || (gb > 0.0f) == before)\n        return -1.0f;\n",
+        replacement="",
+        tests=(
+            "tests/render/test_first_hit.py",
+            "tests/kernels/test_roots.py",
+            "tests/render/test_engine.py::test_each_falloff_and_noise",
+        ),
+        why="im_newton_root: Newton's point is taken for F's root without the sign change "
+        "that confirms it, so a spurious crossing of the interpolant becomes a hit",
+    ),
 ]
 
 

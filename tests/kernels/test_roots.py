@@ -193,3 +193,28 @@ def test_refinement_finds_the_true_root_up_to_cells_away(program, offset_cells):
     # cell (measured: 1.5e-3 cells, 2e-5 of the scene size, from 3.5 cells away)
     assert abs(out[0] - t_true) < 2e-3 * lat.cell, (out[0], t_true)
 
+
+
+@pytest.mark.parametrize("z0", [0.003, 0.005, 0.01])
+def test_refinement_declares_a_crossing_that_f_only_grazes_spurious(program, z0):
+    """A ray that passes the sphere where F peaks 2e-6 below T: an interpolant root placed just
+    before the peak is spurious, and the refinement says so (-1). Newton from there lands
+    within its reach, next to the peak, on the outside: only the sign change that must confirm
+    its root keeps it from being taken for a hit (bench/mutants.py newton-unconfirmed)."""
+    renderer, prg = program
+    scene = sphere_scene()
+    prep = P.prepare_field(scene)
+    lat = P.make_lattice(prep.box_hi, 40, BRICK)
+    bins = P.build_bins(prep, lat)
+    fargs = field_args(renderer.dev, scene, KernelSpec.for_scene(scene), prep, bins)
+    peak = 0.125 - 2e-6  # F's largest value along the ray: (1 - b^2)^3
+    b = np.sqrt(1.0 - peak ** (1.0 / 3.0))
+    o = np.array([b, 0.0, 5.0]) - prep.origin
+    d = np.array([0.0, 0.0, -1.0])
+    t = np.array([5.0 - z0], np.float32)
+    out = np.empty(1, np.float32)
+    ob = renderer.dev.out(4)
+    _run(renderer, prg["t_refine"], 1, *fargs, _f4(o), _f4(d), renderer.dev.buf(t), np.int32(0),
+         np.float32(lat.cell), ob)
+    cl.enqueue_copy(renderer.queue, out, ob)
+    assert out[0] == -1.0, out[0]
