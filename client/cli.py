@@ -113,10 +113,17 @@ def _error_text(r: httpx.Response) -> str:
     return out
 
 
-def _call(method: str, path: str, **kw: Any) -> httpx.Response:
+def _call(
+    method: str, path: str, *, client: httpx.Client | None = None, **kw: Any
+) -> httpx.Response:
+    """One request (on ``client``, kept open by the caller for many, or on a new one); a
+    refusal or an unreachable service ends the command with its message and exit code."""
     try:
-        with _http() as c:
-            r = c.request(method, path, **kw)
+        if client is not None:
+            r = client.request(method, path, **kw)
+        else:
+            with _http() as c:
+                r = c.request(method, path, **kw)
     except httpx.TransportError as exc:
         raise _fail(f"cannot reach the service at {ctx.server}: {exc}", 3) from None
     if r.status_code >= 400:
@@ -429,32 +436,31 @@ def _upload_points(files: list[Path]) -> list[str]:
                     r = c.get(f"/v1/meshes/{mesh_id}")  # HEAD has no body: ask for the error
                     raise _fail(_error_text(r), 1)
             total = sum(f.stat().st_size for _, f in todo)
-            with Progress(
-                "[progress.description]{task.description}",
-                BarColumn(),
-                DownloadColumn(),
-                TransferSpeedColumn(),
-                TimeRemainingColumn(),
-                console=Console(stderr=True),
-                transient=False,
-            ) as bar:
-                task = bar.add_task(f"uploading {len(todo)} file(s)", total=total or 1)
-                for mesh_id, f in todo:
-                    data = f.read_bytes()
-                    r = c.post(
-                        "/v1/meshes",
-                        content=data,
-                        params={"format": f.suffix.lower().lstrip(".")},
-                        headers={"Content-Type": "application/octet-stream"},
-                    )
-                    if r.status_code >= 400:
-                        code = 2 if r.status_code in INPUT_REFUSED else 1
-                        raise _fail(f"{f}: {_error_text(r)}", code)
-                    if r.json().get("id") != mesh_id:
-                        raise _fail(f"{f}: the service stored it under another id", 1)
-                    bar.advance(task, len(data))
-                if not todo:
-                    bar.update(task, completed=1)
+            if todo:  # nothing to send: no bar, only the summary line
+                with Progress(
+                    "[progress.description]{task.description}",
+                    BarColumn(),
+                    DownloadColumn(),
+                    TransferSpeedColumn(),
+                    TimeRemainingColumn(),
+                    console=Console(stderr=True),
+                    transient=False,
+                ) as bar:
+                    task = bar.add_task(f"uploading {len(todo)} file(s)", total=total or 1)
+                    for mesh_id, f in todo:
+                        data = f.read_bytes()
+                        r = c.post(
+                            "/v1/meshes",
+                            content=data,
+                            params={"format": f.suffix.lower().lstrip(".")},
+                            headers={"Content-Type": "application/octet-stream"},
+                        )
+                        if r.status_code >= 400:
+                            code = 2 if r.status_code in INPUT_REFUSED else 1
+                            raise _fail(f"{f}: {_error_text(r)}", code)
+                        if r.json().get("id") != mesh_id:
+                            raise _fail(f"{f}: the service stored it under another id", 1)
+                        bar.advance(task, len(data))
     except httpx.TransportError as exc:
         raise _fail(f"cannot reach the service at {ctx.server}: {exc}", 3) from None
     sent = sum(f.stat().st_size for _, f in todo)
@@ -743,17 +749,18 @@ def fetch(
             2,
         )
     got = 0
-    for f, path in todo:
-        r = _call("GET", f"/v1/jobs/{job_id}/frames/{f['frame']}")
-        digest = hashlib.sha256(r.content).hexdigest()
-        if f.get("sha256") and digest != f["sha256"]:
-            raise _fail(
-                f"frame {f['frame']}: the download's SHA-256 {digest} is not the job's "
-                f"{f['sha256']}; not written (fetch again)",
-                1,
-            )
-        _write_atomic(path, r.content)
-        got += 1
+    with _http() as c:  # one connection for every frame
+        for f, path in todo:
+            r = _call("GET", f"/v1/jobs/{job_id}/frames/{f['frame']}", client=c)
+            digest = hashlib.sha256(r.content).hexdigest()
+            if f.get("sha256") and digest != f["sha256"]:
+                raise _fail(
+                    f"frame {f['frame']}: the download's SHA-256 {digest} is not the job's "
+                    f"{f['sha256']}; not written (fetch again)",
+                    1,
+                )
+            _write_atomic(path, r.content)
+            got += 1
     replaced = f", {len(foreign)} replaced" if foreign else ""
     kept_s = f", {kept} already there" if kept else ""
     typer.echo(f"{got} frame(s) written to {out_dir}{replaced}{kept_s}")
