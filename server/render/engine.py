@@ -16,9 +16,12 @@ Stages (each timed in :attr:`Frame.stats`):
    edges, trace.py), in bands so a render can be cancelled between launches: a brick DDA, a
    cell DDA in occupied bricks, one sign sequence of F - T carried through every brick and
    cell (empty bricks and cells without a crossing by their recorded side), the exact first
-   root of the trilinear interpolant (a cubic along the ray) in alive cells, then regula falsi
-   on the true F; in the no-miss mode, alive and maybe cells are traced on F by segment
-   tracing instead.
+   root of the trilinear interpolant (a cubic along the ray) in alive cells, then Newton on
+   the true F (regula falsi where Newton does not land); in the no-miss mode, alive and maybe
+   cells are traced on F by segment tracing instead.
+
+Stages 1-3 are render/grid.py's :class:`~.grid.Preparation`, stage 4 render/trace.py; both
+reach the device through render/device.py. This module orchestrates them and keeps the cache.
 
 Stages 1-3 are kept per scene content (:class:`Prepared`), so a frame that changes only the
 camera or the channels skips them. The plain marching baseline (method "march") and segment
@@ -35,11 +38,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import pyopencl as cl
 
 from . import prep as P
 from .device import Device, RenderCancelled, list_devices
 from .estimate import FrameStats
 from .grid import GridState, Preparation, Prepared, prepared_key
+from .program import ProgramCache
 from .scene import Camera, Scene
 from .spec import KernelSpec
 from .trace import blank_channels, trace
@@ -101,19 +106,19 @@ class Renderer:
 
     # the device's handles, for kernel tests and benchmarks that launch their own programs
     @property
-    def device(self):  # noqa: ANN201 - a pyopencl.Device
+    def device(self) -> cl.Device:
         return self.dev.device
 
     @property
-    def ctx(self):  # noqa: ANN201 - a pyopencl.Context
+    def ctx(self) -> cl.Context:
         return self.dev.ctx
 
     @property
-    def queue(self):  # noqa: ANN201 - a pyopencl.CommandQueue
+    def queue(self) -> cl.CommandQueue:
         return self.dev.queue
 
     @property
-    def programs(self):  # noqa: ANN201 - a ProgramCache
+    def programs(self) -> ProgramCache:
         return self.dev.programs
 
     @property
