@@ -10,14 +10,11 @@ be refused by POST /v1/render is refused at submission.
 from __future__ import annotations
 
 import json
-import re
-import typing
 
 import anyio
 from fastapi import Request
-from pydantic import BaseModel, ValidationError
+from pydantic import ValidationError
 
-from ..jobs.model import JobDocument
 from ..render.estimate import Estimate, estimate
 from ..render.mesh import AttributeConflict, apply_points
 from ..render.scene import Scene
@@ -26,53 +23,6 @@ from .deps import Service
 from .errors import ApiError, validation_api_error
 from .meshfile import MeshFileError, TooManyVertices, read_points
 from .uploads import BodyLimits, SceneUpload, read_scene_upload
-
-
-def _int_members(model: type[BaseModel]) -> set[str]:
-    """The names of the int fields of ``model`` and of the models inside it."""
-    names: set[str] = set()
-    for name, info in model.model_fields.items():
-        options = typing.get_args(info.annotation) or (info.annotation,)
-        if int in options and bool not in options:
-            names.add(name)
-        for t in options:
-            if isinstance(t, type) and issubclass(t, BaseModel):
-                names |= _int_members(t)
-    return names
-
-
-#: a member that is an int somewhere in a scene or a job document, given a number written as
-#: a float (``"width": 32.0``, ``"count": 1e3``): the documents integral_numbers rewrites
-_INT_AS_FLOAT = (
-    rf'"(?:{"|".join(sorted(_int_members(Scene) | _int_members(JobDocument)))})"'
-    r"\s*:\s*-?[0-9]+(?:\.|[eE])"
-)
-_INT_AS_FLOAT_S = re.compile(_INT_AS_FLOAT)
-_INT_AS_FLOAT_B = re.compile(_INT_AS_FLOAT.encode())
-
-
-def integral_number(text: str) -> int | float:
-    """A JSON number written as a float: an int when its value is one (32.0, 1e3)."""
-    value = float(text)
-    return int(value) if value.is_integer() and abs(value) <= 2**53 else value
-
-
-def integral_numbers(raw: str | bytes) -> str | bytes:
-    """``raw`` with each integral number written as an integer (32.0 as 32, 1e3 as 1000).
-
-    JSON does not tell 32.0 from 32 (RFC 8259), and openapi.yaml's ``integer`` (JSON Schema's:
-    any number with a zero fraction) takes both, but pydantic's strict mode, which the scene
-    and the job document are read in, takes only 32 for an int. Only a document that gives an
-    int member such a number is parsed and written again (one regex scan decides, so a large
-    mesh costs nothing more); one that is not JSON is returned as it is, for the validator to
-    refuse."""
-    pattern = _INT_AS_FLOAT_S if isinstance(raw, str) else _INT_AS_FLOAT_B
-    if pattern.search(raw) is None:  # type: ignore[arg-type]
-        return raw
-    try:
-        return json.dumps(json.loads(raw, parse_float=integral_number))
-    except (ValueError, RecursionError):
-        return raw
 
 
 def body_limits(svc: Service) -> BodyLimits:
@@ -97,9 +47,9 @@ def build_scene(upload: SceneUpload, max_vertices: int) -> Scene:
     a per-vertex list in the document with the same attribute in the file is a 422)."""
     try:
         if upload.mesh_file is None:
-            return Scene.model_validate_json(integral_numbers(upload.scene_json), strict=True)
+            return Scene.model_validate_json(upload.scene_json, strict=True)
         try:
-            doc = json.loads(upload.scene_json, parse_float=integral_number)
+            doc = json.loads(upload.scene_json)
         except (ValueError, UnicodeDecodeError):
             raise ApiError(
                 422, "validation_error", "the scene part is not valid JSON", field="scene"

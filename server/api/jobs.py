@@ -67,7 +67,7 @@ from ..render.lattice import LADDER_STEPS
 from ..render.prep import UnrenderableScene
 from ..render.preview import PNG_MEDIA_TYPE, png_preview
 from ..render.spec import BRICK
-from .admission import check_cheap_limits, check_cost_limits, integral_numbers
+from .admission import check_cheap_limits, check_cost_limits
 from .deps import Service, ServiceDep
 from .errors import ApiError, unrenderable_error, validation_api_error
 from .render import (
@@ -637,7 +637,7 @@ async def submit_job(
 ) -> Job:
     raw = await _read_document(request, svc)
     try:
-        doc = JobDocument.model_validate_json(integral_numbers(raw), strict=True)
+        doc = JobDocument.model_validate_json(raw, strict=True)
     except ValidationError as exc:
         raise validation_api_error(exc) from None
     _frame_limit(doc, svc)

@@ -48,7 +48,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-from ..render.scene import Scene
+from ..render.scene import Integer, Scene
 from .meshstore import FILE_KEY, MESH_ID, MeshInfo
 
 #: frames one job may hold (also a service setting, which may only lower it)
@@ -233,7 +233,7 @@ class Track(_Model):
 class Animate(_Model):
     """``count`` frames with values interpolated along ``tracks``."""
 
-    count: int = Field(
+    count: Integer = Field(
         ge=1,
         le=MAX_FRAMES,
         description="number of frames (at most the service's max_job_frames); each frame's "
@@ -261,10 +261,10 @@ class JobDocument(_Model):
     in every URL, resource, event and EXR header of the job (see the module docstring)."""
 
     name: str = Field(default="job", min_length=1, max_length=200)
-    priority: int = Field(
+    priority: Integer = Field(
         default=0, ge=-100, le=100, description="higher runs first; ties run in submission order"
     )
-    first_frame: int = Field(
+    first_frame: Integer = Field(
         default=0,
         ge=MIN_FIRST_FRAME,
         le=MAX_FIRST_FRAME,

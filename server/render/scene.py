@@ -15,12 +15,29 @@ from typing import Annotated, ClassVar, Literal
 import numpy as np
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     field_validator,
     model_validator,
 )
 
+
+def _integral(value: object) -> object:
+    """A number with no fraction written as a float (32.0, 1e3) as the int it is: JSON does not
+    tell 32.0 from 32 (RFC 8259) and the contract's ``integer`` (JSON Schema's: any number with
+    a zero fraction) takes both, while strict validation takes only an int. Anything else
+    (32.5, "32", true) is left for the int validation to refuse."""
+    if isinstance(value, float) and value.is_integer() and abs(value) <= 2**53:
+        return int(value)
+    return value
+
+
+#: what an integer member of a scene or a job document carries: 32 or 32.0, never 32.5, "32" or
+#: true. Put after the member's Field constraints (Annotated[int, Field(ge=...), INTEGRAL]), so
+#: that its JSON schema keeps minimum and maximum.
+INTEGRAL = BeforeValidator(_integral)
+Integer = Annotated[int, INTEGRAL]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
 
@@ -128,7 +145,7 @@ class Noise(_Model):
 
     amplitude: Annotated[float, Field(ge=0, le=1e3, allow_inf_nan=False)]
     frequency: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
-    octaves: Annotated[int, Field(ge=1, le=12)] = 1
+    octaves: Annotated[int, Field(ge=1, le=12), INTEGRAL] = 1
     lacunarity: Annotated[float, Field(gt=0, le=16, allow_inf_nan=False)] = 2.0
     gain: Annotated[float, Field(ge=0, le=4, allow_inf_nan=False)] = 0.5
     offset: Vec3 = (0.0, 0.0, 0.0)
@@ -169,8 +186,8 @@ class Camera(_Model):
     fov_y_deg: Annotated[float, Field(ge=MIN_FOV_Y_DEG, lt=180, allow_inf_nan=False)] = Field(
         description="vertical field of view in degrees, 0.001 <= fov_y_deg < 180"
     )
-    width: Annotated[int, Field(ge=1, le=65536)]
-    height: Annotated[int, Field(ge=1, le=65536)]
+    width: Annotated[int, Field(ge=1, le=65536), INTEGRAL]
+    height: Annotated[int, Field(ge=1, le=65536), INTEGRAL]
     near: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     far: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
 
@@ -215,10 +232,10 @@ class Camera(_Model):
 class GridSettings(_Model):
     """Quality knobs of the grid method (the 2005 note's method)."""
 
-    resolution: Annotated[int, Field(ge=4, le=4096)] = Field(
+    resolution: Annotated[int, Field(ge=4, le=4096), INTEGRAL] = Field(
         default=160, description="cells along the longest axis of the surface's bounding box"
     )
-    substeps: Annotated[int, Field(ge=1, le=64)] = Field(
+    substeps: Annotated[int, Field(ge=1, le=64), INTEGRAL] = Field(
         default=4,
         deprecated=True,
         description="no effect: the grid finds the exact first root of the trilinear "
@@ -243,7 +260,7 @@ class GridSettings(_Model):
 class MarchSettings(_Model):
     """Quality knobs of the plain ray-marching baseline."""
 
-    steps: Annotated[int, Field(ge=4, le=65536)] = Field(
+    steps: Annotated[int, Field(ge=4, le=65536), INTEGRAL] = Field(
         default=640,
         description="fixed steps across the longest axis of the surface's bounding box "
         "(step = longest extent / steps)",
@@ -253,7 +270,7 @@ class MarchSettings(_Model):
 class SegmentSettings(_Model):
     """Segment tracing (Galin et al. 2020): Lipschitz-safe steps on F along the ray."""
 
-    resolution: Annotated[int, Field(ge=64, le=1 << 24)] = Field(
+    resolution: Annotated[int, Field(ge=64, le=1 << 24), INTEGRAL] = Field(
         default=1 << 16,
         description="the smallest step is the longest extent of the surface's bounding box "
         "divided by this; where the bound asks for less (a ray grazing the surface) the ray "
@@ -268,10 +285,10 @@ class RenderSettings(_Model):
     grid: GridSettings = GridSettings()
     march: MarchSettings = MarchSettings()
     segment: SegmentSettings = SegmentSettings()
-    bisect_iters: Annotated[int, Field(ge=0, le=60)] = Field(
+    bisect_iters: Annotated[int, Field(ge=0, le=60), INTEGRAL] = Field(
         default=10, description="bisection steps on a bracketed sign change"
     )
-    refine_iters: Annotated[int, Field(ge=0, le=32)] = Field(
+    refine_iters: Annotated[int, Field(ge=0, le=32), INTEGRAL] = Field(
         default=8,
         description="grid method: regula-falsi steps on the true field F around the root "
         "found on the interpolant (0: keep the interpolant's root)",
@@ -282,7 +299,7 @@ class RenderSettings(_Model):
         "tail_cutoff * threshold",
     )
     channels: list[Channel] = Field(default_factory=list)
-    samples: Annotated[int, Field(ge=1, le=MAX_SAMPLES)] = Field(
+    samples: Annotated[int, Field(ge=1, le=MAX_SAMPLES), INTEGRAL] = Field(
         default=1,
         description="antialiasing: n x n stratified sub-samples per pixel, 1 <= n <= 8 (1: one "
         "ray through each pixel centre). A is then the covered fraction of the samples, R, G, B "

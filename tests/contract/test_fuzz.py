@@ -166,7 +166,7 @@ BEYOND_THE_SCHEMA = (
 LIMITS = "service limits"
 
 #: Violations found and not fixed yet, each counted (it had a failing test of its own): none.
-#: (32.0 for an integer was one: api/admission.py's integral_numbers)
+#: (32.0 for an integer was one: render/scene.py's Integer takes it now)
 KNOWN_VIOLATIONS: tuple[BeyondTheSchema, ...] = ()
 
 #: requests the HTTP server refused before the app (not the app's answers)
