@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 import anyio
 from fastapi import Depends, Request
@@ -13,6 +13,8 @@ from ..jobs.manager import JobManager
 from ..render.scheduler import Scheduler
 from ..settings import Settings
 from .observe import Metrics
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -32,6 +34,12 @@ class Service:
     #: threads the job streams block in while they wait for news (their own, so that open
     #: streams never take the threads the other routes run on); made by the app's lifespan
     stream_limiter: anyio.CapacityLimiter | None = None
+
+
+async def in_thread(fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)`` on a worker thread (the job store is SQLite, files are files), so the
+    event loop never blocks on it."""
+    return await anyio.to_thread.run_sync(lambda: fn(*args))
 
 
 def get_service(request: Request) -> Service:

@@ -31,7 +31,7 @@ import re
 import secrets
 import time
 from collections.abc import AsyncIterator, Callable
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any
 
 import anyio
 from fastapi import APIRouter, Header, Path, Query, Request, Response
@@ -68,7 +68,7 @@ from ..render.prep import UnrenderableScene
 from ..render.preview import PNG_MEDIA_TYPE, png_preview
 from ..render.spec import BRICK
 from .admission import check_cheap_limits, check_cost_limits
-from .deps import Service, ServiceDep
+from .deps import Service, ServiceDep, in_thread
 from .errors import ApiError, unrenderable_error, validation_api_error
 from .render import (
     EXR_MEDIA_TYPE,
@@ -78,6 +78,8 @@ from .render import (
     preview_size,
 )
 from .schemas import (
+    INTERNAL_ERROR_DOC,
+    UNAUTHORIZED_DOC,
     FrameCounts,
     Job,
     JobFrame,
@@ -92,8 +94,6 @@ from .security import Authorized
 from .uploads import declared_length, read_limited_body, too_large
 
 router = APIRouter(prefix="/v1", tags=["jobs"], dependencies=[Authorized])
-
-T = TypeVar("T")
 
 
 #: what a job id looks like; anything else is answered 404 without asking the store
@@ -110,12 +110,7 @@ MULTIPART_MIXED = "multipart/mixed"
 
 
 # -- documentation of the responses
-_401 = error_doc(
-    "The service has a token and the request does not carry it.",
-    {"WWW-Authenticate": header_doc("Bearer")},
-)
 _404_JOB = error_doc("No job with that id (or it was deleted).")
-_500 = error_doc("An unexpected error; the body carries only the request id.")
 _507 = error_doc(
     "Insufficient Storage: the server's disk (its job store or its frames) is full, so the "
     "change could not be written and nothing was changed (code insufficient_storage). Try "
@@ -172,7 +167,7 @@ SUBMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
     },
     201: {"model": Job, "description": "The job, queued.", "headers": _LOCATION},
     400: error_doc("The body cannot be read (bad Content-Length)."),
-    401: _401,
+    401: UNAUTHORIZED_DOC,
     409: error_doc(
         "The Idempotency-Key was used before with another document (field: Idempotency-Key). "
         "A key names one submission; use a new key for a new job."
@@ -191,17 +186,17 @@ SUBMIT_RESPONSES: dict[int | str, dict[str, Any]] = {
         "limit_exceeded, that limit and setting. A track whose path names no scene member is "
         "refused at animate.tracks.<i>.path."
     ),
-    500: _500,
+    500: INTERNAL_ERROR_DOC,
     507: _507,
 }
 
 _422_ID = error_doc("job_id is not a job id (1 to 64 letters, digits, '_' or '-').")
 
 JOB_RESPONSES: dict[int | str, dict[str, Any]] = {
-    401: _401,
+    401: UNAUTHORIZED_DOC,
     404: _404_JOB,
     422: _422_ID,
-    500: _500,
+    500: INTERNAL_ERROR_DOC,
 }
 
 FRAME_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -222,7 +217,7 @@ FRAME_RESPONSES: dict[int | str, dict[str, Any]] = {
         },
     },
     304: {"description": "If-None-Match names the frame's ETag: the file has not changed."},
-    401: _401,
+    401: UNAUTHORIZED_DOC,
     404: error_doc("No job with that id, or the job has no frame with that number."),
     406: error_doc("The Accept header allows neither image/x-exr nor image/png (field: Accept)."),
     409: error_doc(
@@ -235,7 +230,7 @@ FRAME_RESPONSES: dict[int | str, dict[str, Any]] = {
         },
     ),
     422: error_doc("job_id is not a job id, frame is not an integer, or size is out of range."),
-    500: _500,
+    500: INTERNAL_ERROR_DOC,
 }
 
 STREAM_FRAMES_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -251,14 +246,14 @@ STREAM_FRAMES_RESPONSES: dict[int | str, dict[str, Any]] = {
         "ask again for the rest.",
         "content": {MULTIPART_MIXED: {"schema": {"type": "string", "format": "binary"}}},
     },
-    401: _401,
+    401: UNAUTHORIZED_DOC,
     404: _404_JOB,
     406: error_doc(
         "The request does not accept multipart/mixed: send 'Accept: multipart/mixed' (each "
         "frame alone is at frames[].href of the job)."
     ),
     422: _422_ID,
-    500: _500,
+    500: INTERNAL_ERROR_DOC,
 }
 
 STREAM_EVENTS_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -273,10 +268,10 @@ STREAM_EVENTS_RESPONSES: dict[int | str, dict[str, Any]] = {
         "alive.",
         "content": {"text/event-stream": {"schema": {"type": "string"}}},
     },
-    401: _401,
+    401: UNAUTHORIZED_DOC,
     404: _404_JOB,
     422: error_doc("job_id is not a job id, or Last-Event-ID is not a non-negative integer."),
-    500: _500,
+    500: INTERNAL_ERROR_DOC,
 }
 
 CANCEL_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -293,14 +288,14 @@ CANCEL_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 RETRY_RESPONSES: dict[int | str, dict[str, Any]] = {
     202: {"model": Job, "description": "Every failed and canceled frame is queued again."},
-    401: _401,
+    401: UNAUTHORIZED_DOC,
     404: _404_JOB,
     409: error_doc(
         "The job has no failed or canceled frame to retry, or a stored mesh file it names was "
         "deleted since it finished (field mesh.file; upload it again first)."
     ),
     422: _422_ID,
-    500: _500,
+    500: INTERNAL_ERROR_DOC,
     507: _507,
 }
 
@@ -312,11 +307,6 @@ DELETE_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 
 # -- helpers
-async def _call(fn: Callable[..., T], *args: Any) -> T:
-    """``fn(*args)`` on a worker thread (the store is SQLite)."""
-    return await anyio.to_thread.run_sync(lambda: fn(*args))
-
-
 def _not_found(job_id: str) -> ApiError:
     shown = job_id if _JOB_ID.match(job_id) else job_id[:64].encode("ascii", "replace").decode()
     return ApiError(404, "not_found", f"no job {shown!r}", field="job_id")
@@ -324,7 +314,7 @@ def _not_found(job_id: str) -> ApiError:
 
 async def _get(svc: Service, job_id: str, *, frames: bool = True) -> JobView:
     try:
-        return await _call(lambda: svc.jobs.get(job_id, frames=frames))
+        return await in_thread(lambda: svc.jobs.get(job_id, frames=frames))
     except JobNotFound:
         raise _not_found(job_id) from None
 
@@ -675,9 +665,9 @@ async def submit_job(
     summary="Jobs, newest first, optionally of one state",
     response_model=JobList,
     responses={
-        401: _401,
+        401: UNAUTHORIZED_DOC,
         422: error_doc("state is not a job state, or limit or offset is out of range."),
-        500: _500,
+        500: INTERNAL_ERROR_DOC,
     },
 )
 async def list_jobs(
@@ -686,7 +676,7 @@ async def list_jobs(
     limit: Annotated[int, Query(ge=1, le=1000, description="jobs per page")] = 100,
     offset: Annotated[int, Query(ge=0, le=2**31 - 1, description="jobs to skip")] = 0,
 ) -> JobList:
-    views = await _call(lambda: svc.jobs.list(state=state, limit=limit, offset=offset))
+    views = await in_thread(lambda: svc.jobs.list(state=state, limit=limit, offset=offset))
     now = time.time()
     return JobList(
         jobs=[JobSummary(**_summary_fields(v, now)) for v in views], limit=limit, offset=offset
@@ -781,8 +771,8 @@ async def fetch_job_frame(
         raise not_acceptable(accept)
     size = preview_size(request)
     try:
-        path = await _call(svc.jobs.frame_path, job_id, frame)
-        data = await _call(path.read_bytes)
+        path = await in_thread(svc.jobs.frame_path, job_id, frame)
+        data = await in_thread(path.read_bytes)
     except FrameNotReady as exc:
         raise _not_ready(job_id, exc, view) from None
     except (FrameNotFound, FileNotFoundError):
@@ -796,7 +786,7 @@ async def fetch_job_frame(
     if if_none_match is not None and etag in {t.strip() for t in if_none_match.split(",")}:
         return Response(status_code=304, headers=headers)
     if media_type == PNG_MEDIA_TYPE:
-        data = await _call(lambda: png_preview(decode_exr(data)[1], size))
+        data = await in_thread(lambda: png_preview(decode_exr(data)[1], size))
     return Response(content=data, media_type=media_type, headers=headers)
 
 
@@ -841,18 +831,18 @@ async def _frame_parts(
     while True:
         # the event cursor first, then the job: a change after the look is an event after it
         try:
-            done = await _call(svc.jobs.events, job_id, cursor)
+            done = await in_thread(svc.jobs.events, job_id, cursor)
             if done:
                 cursor = done[-1].id
-            view = await _call(svc.jobs.get, job_id)
+            view = await in_thread(svc.jobs.get, job_id)
         except JobNotFound:
             break
         for f in view.frames:
             if f.state is not FrameState.done or f.frame in sent:
                 continue
             try:
-                path = await _call(svc.jobs.frame_path, job_id, f.frame)
-                data = await _call(path.read_bytes)
+                path = await in_thread(svc.jobs.frame_path, job_id, f.frame)
+                data = await in_thread(path.read_bytes)
             except (FrameNotReady, FrameNotFound, FileNotFoundError):
                 continue  # changed under us: the next look says how
             except JobNotFound:
@@ -954,16 +944,16 @@ def _sse(ev: Event) -> dict[str, str]:
 
 async def _event_stream(svc: Service, job_id: str, after: int) -> AsyncIterator[dict[str, str]]:
     try:
-        news = await _call(svc.jobs.events, job_id, after)
+        news = await in_thread(svc.jobs.events, job_id, after)
         while True:
             for ev in news:
                 yield _sse(ev)
                 after = ev.id
             # Every state change appends an event in the same transaction: a terminal job
             # with nothing after the cursor has had its terminal event sent.
-            view = await _call(lambda: svc.jobs.get(job_id, frames=False))
+            view = await in_thread(lambda: svc.jobs.get(job_id, frames=False))
             if view.state in JOB_TERMINAL:
-                news = await _call(svc.jobs.events, job_id, after)
+                news = await in_thread(svc.jobs.events, job_id, after)
                 if not news:
                     return
                 continue
@@ -1014,7 +1004,7 @@ async def cancel_job(job_id: JobId, response: Response, svc: ServiceDep) -> Job:
         response.status_code = 200
         return job_resource(await _get(svc, job_id))
     try:
-        return job_resource(await _call(svc.jobs.cancel, job_id))
+        return job_resource(await in_thread(svc.jobs.cancel, job_id))
     except JobNotFound:
         raise _not_found(job_id) from None
 
@@ -1029,7 +1019,7 @@ async def cancel_job(job_id: JobId, response: Response, svc: ServiceDep) -> Job:
 )
 async def retry_job(job_id: JobId, svc: ServiceDep) -> Job:
     try:
-        return job_resource(await _call(svc.jobs.retry, job_id))
+        return job_resource(await in_thread(svc.jobs.retry, job_id))
     except JobNotFound:
         raise _not_found(job_id) from None
     except MeshesGone as exc:
@@ -1050,7 +1040,7 @@ async def retry_job(job_id: JobId, svc: ServiceDep) -> Job:
 )
 async def delete_job(job_id: JobId, svc: ServiceDep) -> Response:
     try:
-        await _call(svc.jobs.delete, job_id)
+        await in_thread(svc.jobs.delete, job_id)
     except JobNotFound:
         raise _not_found(job_id) from None
     return Response(status_code=204)

@@ -16,26 +16,22 @@ read them; they survive restarts.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal
 
-import anyio
 from fastapi import APIRouter, Path, Query, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 from python_multipart.multipart import parse_options_header
 
 from ..jobs.meshstore import MESH_ID, MeshInfo, MeshInUse, MeshMissing
 from ..render.mesh import sniff_type
-from .deps import ServiceDep
+from .deps import ServiceDep, in_thread
 from .errors import ApiError
 from .meshfile import MeshFileError, TooManyVertices, read_points
-from .schemas import error_doc, header_doc
+from .schemas import INTERNAL_ERROR_DOC, UNAUTHORIZED_DOC, error_doc, header_doc
 from .security import Authorized
 from .uploads import declared_length, read_limited_body, too_large
 
 router = APIRouter(prefix="/v1", tags=["meshes"], dependencies=[Authorized])
-
-T = TypeVar("T")
 
 MeshFormat = Literal["obj", "ply", "npy", "npz"]
 
@@ -97,18 +93,9 @@ def _location(mesh_id: str) -> str:
     return f"/v1/meshes/{mesh_id}"
 
 
-async def _call(fn: Callable[..., T], *args: Any) -> T:
-    return await anyio.to_thread.run_sync(lambda: fn(*args))
-
-
 # -- documentation of the responses
-_401 = error_doc(
-    "The service has a token and the request does not carry it.",
-    {"WWW-Authenticate": header_doc("Bearer")},
-)
 _404 = error_doc("No stored file with that id (never uploaded, or deleted).")
 _422_ID = error_doc("mesh_id is not a mesh id (the SHA-256 of the file: 64 lower-case hex digits).")
-_500 = error_doc("An unexpected error; the body carries only the request id.")
 _507 = error_doc(
     "Insufficient Storage: the storage root's disk is full; nothing was stored or removed. "
     "Try again after Retry-After seconds.",
@@ -140,7 +127,7 @@ UPLOAD_RESPONSES: dict[int | str, dict[str, Any]] = {
     },
     201: {"model": StoredMesh, "description": "The file, stored.", "headers": _LOCATION},
     400: error_doc("The body cannot be read (bad Content-Length)."),
-    401: _401,
+    401: UNAUTHORIZED_DOC,
     413: error_doc(
         "The file is larger than max_mesh_upload_bytes (limit and setting say so); nothing "
         "was stored."
@@ -155,7 +142,7 @@ UPLOAD_RESPONSES: dict[int | str, dict[str, Any]] = {
         "points than max_vertices (code limit_exceeded), or its contents are not the format "
         "that format or Content-Type names (field format or Content-Type)."
     ),
-    500: _500,
+    500: INTERNAL_ERROR_DOC,
     507: _507,
 }
 
@@ -256,11 +243,11 @@ async def submit_mesh(
     data = await read_limited_body(request, limit, "the mesh file", "max_mesh_upload_bytes")
     file_format = _check_format(named, where, data)
     mesh_id = hashlib.sha256(data).hexdigest()
-    info = await _call(svc.jobs.meshes.info, mesh_id)
+    info = await in_thread(svc.jobs.meshes.info, mesh_id)
     created = False
     if info is None:
-        points = await _call(_read, data, svc.settings.max_vertices)
-        info, created = await _call(svc.jobs.put_mesh, mesh_id, data, file_format, points)
+        points = await in_thread(_read, data, svc.settings.max_vertices)
+        info, created = await in_thread(svc.jobs.put_mesh, mesh_id, data, file_format, points)
     response.status_code = 201 if created else 200
     response.headers["Location"] = _location(mesh_id)
     return mesh_resource(info)
@@ -272,9 +259,9 @@ async def submit_mesh(
     summary="Stored mesh and point files, oldest first",
     response_model=MeshList,
     responses={
-        401: _401,
+        401: UNAUTHORIZED_DOC,
         422: error_doc("limit or offset is out of range."),
-        500: _500,
+        500: INTERNAL_ERROR_DOC,
     },
 )
 async def list_meshes(
@@ -282,7 +269,7 @@ async def list_meshes(
     limit: Annotated[int, Query(ge=1, le=10000, description="files per page")] = 1000,
     offset: Annotated[int, Query(ge=0, le=2**31 - 1, description="files to skip")] = 0,
 ) -> MeshList:
-    found = await _call(svc.jobs.meshes.list)
+    found = await in_thread(svc.jobs.meshes.list)
     return MeshList(
         meshes=[mesh_resource(m) for m in found[offset : offset + limit]],
         limit=limit,
@@ -304,10 +291,10 @@ def _not_found(mesh_id: str) -> ApiError:
     operation_id="fetchMesh",
     summary="A stored file's record: format, points, size",
     response_model=StoredMesh,
-    responses={401: _401, 404: _404, 422: _422_ID, 500: _500},
+    responses={401: UNAUTHORIZED_DOC, 404: _404, 422: _422_ID, 500: INTERNAL_ERROR_DOC},
 )
 async def fetch_mesh(mesh_id: MeshId, svc: ServiceDep) -> StoredMesh:
-    info = await _call(svc.jobs.meshes.info, mesh_id)
+    info = await in_thread(svc.jobs.meshes.info, mesh_id)
     if info is None:
         raise _not_found(mesh_id)
     return mesh_resource(info)
@@ -323,14 +310,14 @@ async def fetch_mesh(mesh_id: MeshId, svc: ServiceDep) -> StoredMesh:
             "description": "The file is stored (a client need not upload it).",
             "headers": {"X-Isomarch-Vertices": header_doc("points the file holds", "integer")},
         },
-        401: _401,
+        401: UNAUTHORIZED_DOC,
         404: _404,
         422: _422_ID,
-        500: _500,
+        500: INTERNAL_ERROR_DOC,
     },
 )
 async def check_mesh(mesh_id: MeshId, svc: ServiceDep) -> Response:
-    info = await _call(svc.jobs.meshes.info, mesh_id)
+    info = await in_thread(svc.jobs.meshes.info, mesh_id)
     if info is None:
         raise _not_found(mesh_id)
     return Response(status_code=200, headers={"X-Isomarch-Vertices": str(info.vertices)})
@@ -344,7 +331,7 @@ async def check_mesh(mesh_id: MeshId, svc: ServiceDep) -> Response:
     response_class=Response,
     responses={
         204: {"description": "The file is removed."},
-        401: _401,
+        401: UNAUTHORIZED_DOC,
         404: _404,
         409: error_doc(
             "A job that is not finished (queued or running) names the file; the message lists "
@@ -353,13 +340,13 @@ async def check_mesh(mesh_id: MeshId, svc: ServiceDep) -> Response:
             "again."
         ),
         422: _422_ID,
-        500: _500,
+        500: INTERNAL_ERROR_DOC,
         507: _507,
     },
 )
 async def delete_mesh(mesh_id: MeshId, svc: ServiceDep) -> Response:
     try:
-        await _call(svc.jobs.delete_mesh, mesh_id)
+        await in_thread(svc.jobs.delete_mesh, mesh_id)
     except MeshMissing:
         raise _not_found(mesh_id) from None
     except MeshInUse as exc:

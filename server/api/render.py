@@ -28,7 +28,14 @@ from ..render.scheduler import Deadline, QueueFull, RendererLike, RenderTimedOut
 from .admission import admit, body_limits, queue_full_error
 from .deps import ServiceDep
 from .errors import ApiError
-from .schemas import Limits, RenderCheck, error_doc, header_doc
+from .schemas import (
+    INTERNAL_ERROR_DOC,
+    UNAUTHORIZED_DOC,
+    Limits,
+    RenderCheck,
+    error_doc,
+    header_doc,
+)
 from .security import Authorized
 from .uploads import read_scene_upload
 
@@ -110,10 +117,7 @@ SCENE_REQUEST_BODY: dict[str, Any] = {
 
 COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
     400: error_doc("The body cannot be read (bad Content-Length, broken multipart)."),
-    401: error_doc(
-        "The service has a token and the request does not carry it.",
-        {"WWW-Authenticate": header_doc("Bearer")},
-    ),
+    401: UNAUTHORIZED_DOC,
     413: error_doc(
         "The body, the scene part or the mesh file is over its size limit "
         "(field and limit name which)."
@@ -123,7 +127,7 @@ COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
         "The scene is invalid or over a limit: field names the offending field "
         "(e.g. camera.width), limit and setting the bound."
     ),
-    500: error_doc("An unexpected error; the body carries only the request id."),
+    500: INTERNAL_ERROR_DOC,
 }
 
 RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {

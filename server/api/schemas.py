@@ -286,3 +286,11 @@ def error_doc(description: str, headers: dict[str, Any] | None = None) -> dict[s
 def header_doc(description: str, type_: str = "string") -> dict[str, Any]:
     """An OpenAPI response header entry."""
     return {"description": description, "schema": {"type": type_}}
+
+
+#: the 401 and 500 of every route behind the token
+UNAUTHORIZED_DOC = error_doc(
+    "The service has a token and the request does not carry it.",
+    {"WWW-Authenticate": header_doc("Bearer")},
+)
+INTERNAL_ERROR_DOC = error_doc("An unexpected error; the body carries only the request id.")
