@@ -219,6 +219,19 @@ inline float im_grid_hit(const im_field_t *fld, im_ray_t r, float th, int before
                           IM_REFINE_TOL * cell, gn, cost);
 }
 
+/* The ray enters, at t, a brick or cell wholly on `side` of T: a side other than the one it
+ * carries (*in, -1: not known yet) is a crossing on the shared face, refined on F (the hit, or
+ * -1); the ray then carries `side`. */
+inline float im_enter_side(const im_field_t *fld, im_ray_t r, float t, int side, int *in,
+                           float cell, float t_min, int refine_iters, float4 *gn, int *cost)
+{
+    float hit = -1.0f;
+    if (*in >= 0 && side != *in)
+        hit = im_grid_hit(fld, r, t, *in, cell, t_min, refine_iters, gn, cost);
+    *in = side;
+    return hit;
+}
+
 #if IM_NO_MISS
 /* The no-miss mode's test, one work-item per cell of the kept bricks: a cell that is not alive
  * but whose conservative bound on F admits a crossing (im_classify == 2) gets its "maybe" bit. */
@@ -314,10 +327,8 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
             int slot = brick_table[(bd.cell.z * bdims.y + bd.cell.y) * bdims.x + bd.cell.x];
             if (tb_out > bd.t && slot < 0) {
                 /* a brick without a stored corner is all on one side */
-                int side = slot == IM_SLOT_INSIDE;
-                if (in >= 0 && side != in)
-                    hit = im_grid_hit(&fld, r, bd.t, in, cell, t0, refine_iters, &gn, &cost);
-                in = side;
+                hit = im_enter_side(&fld, r, bd.t, slot == IM_SLOT_INSIDE, &in, cell, t0,
+                                    refine_iters, &gn, &cost);
             } else if (tb_out > bd.t) {
                 __global const float *bc = corners + (size_t)slot * IM_BRICK_CORNERS;
                 __global const uint *bm = masks + (size_t)slot * IM_MASK_SETS * IM_MASK_WORDS;
@@ -336,12 +347,9 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                         if (!maybe) {
                             /* F is on one side of T all over the cell (its bound says so) */
                             int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
-                            if (in >= 0 && side != in) {
-                                hit = im_grid_hit(&fld, r, cd.t, in, cell, t0, refine_iters,
-                                                  &gn, &cost);
-                                if (hit >= 0.0f) break;
-                            }
-                            in = side;
+                            hit = im_enter_side(&fld, r, cd.t, side, &in, cell, t0,
+                                                refine_iters, &gn, &cost);
+                            if (hit >= 0.0f) break;
                         } else {
                             /* alive or maybe: F itself, with Lipschitz-safe steps; the ray's
                              * side is F's own, proven at every cell it passed */
@@ -387,12 +395,9 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                             in = im_cubic_at(k, 1.0f) > 0.0f;
                         } else {
                             int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
-                            if (in >= 0 && side != in) {
-                                hit = im_grid_hit(&fld, r, cd.t, in, cell, t0, refine_iters,
-                                                  &gn, &cost);
-                                if (hit >= 0.0f) break;
-                            }
-                            in = side;
+                            hit = im_enter_side(&fld, r, cd.t, side, &in, cell, t0,
+                                                refine_iters, &gn, &cost);
+                            if (hit >= 0.0f) break;
                         }
 #endif
                     }
