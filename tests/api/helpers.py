@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
+import asyncio
 import atexit
 import contextlib
 import copy
 import shutil
 import socket
+import subprocess
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
+import pytest
 from isomarch.server.settings import Settings
 
 from ..render.helpers import MINIMAL
@@ -121,6 +125,43 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def wait_until_serving(
+    proc: subprocess.Popen, base: str, output: Callable[[], str], timeout: float = 60.0
+) -> None:
+    """Returns once the server process ``proc`` answers GET {base}/v1/health with 200; fails
+    the test, with ``output()`` (what the server printed), if it exits first, and after
+    ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if proc.poll() is not None:
+            pytest.fail(f"the server exited {proc.returncode} at start-up:\n{output()}")
+        try:
+            if httpx.get(f"{base}/v1/health", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            pytest.fail(f"the server did not come up within {timeout:g} s")
+        time.sleep(0.1)
+
+
+@contextlib.asynccontextmanager
+async def serving(app: Any) -> AsyncIterator[httpx.AsyncClient]:
+    """An async client of ``app`` in process, inside its lifespan."""
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as c:
+            yield c
+
+
+async def until(cond: Callable[[], bool], timeout: float = 10.0) -> None:
+    """Waits (on the event loop) until ``cond()``; fails the test after ``timeout`` s."""
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < timeout, "condition not reached"
+        await asyncio.sleep(0.005)
 
 
 @contextlib.contextmanager

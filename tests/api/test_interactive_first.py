@@ -12,18 +12,13 @@ from __future__ import annotations
 import asyncio
 import copy
 import threading
-import time
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
 from typing import Any
 
-import httpx
 import pytest
-from fastapi import FastAPI
 from isomarch.server.app import create_app
 from isomarch.server.render.engine import Renderer
 
-from .helpers import api_settings, scene
+from .helpers import api_settings, scene, serving, until
 
 pytestmark = pytest.mark.anyio
 
@@ -55,21 +50,6 @@ class Turnstile:
         return self.real.render(scene, cancel, field=field)
 
 
-@asynccontextmanager
-async def serving(app: FastAPI) -> AsyncIterator[httpx.AsyncClient]:
-    async with app.router.lifespan_context(app):
-        transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://test") as c:
-            yield c
-
-
-async def until(cond, timeout: float = 20.0) -> None:
-    t0 = time.monotonic()
-    while not cond():
-        assert time.monotonic() - t0 < timeout, "condition not reached"
-        await asyncio.sleep(0.01)
-
-
 JOB_WIDTH, RENDER_WIDTH = 16, 20
 
 
@@ -86,16 +66,16 @@ async def test_an_interactive_render_waits_for_one_job_frame_then_goes_first(poc
         r = await c.post("/v1/jobs", json=job)
         assert r.status_code == 201, r.text
         job_id = r.json()["id"]
-        await until(lambda: gate.held == 1)  # frame 0 on the device
+        await until(lambda: gate.held == 1, timeout=20)  # frame 0 on the device
         svc = app.state.service
         assert svc.scheduler.batch_waiting > 0  # and the job's next frames queued behind it
 
         doc = copy.deepcopy(base)
         doc["camera"]["width"] = RENDER_WIDTH
         render = asyncio.ensure_future(c.post("/v1/render", json=doc))
-        await until(lambda: svc.scheduler.waiting == 1)
+        await until(lambda: svc.scheduler.waiting == 1, timeout=20)
         gate.tokens.release()  # the frame in flight finishes ...
-        await until(lambda: len(gate.log) == 1 and gate.held == 1)
+        await until(lambda: len(gate.log) == 1 and gate.held == 1, timeout=20)
         gate.tokens.release()  # ... and the next render on the device is the interactive one
         resp = await render
         assert resp.status_code == 200, resp.text
@@ -105,4 +85,4 @@ async def test_an_interactive_render_waits_for_one_job_frame_then_goes_first(poc
         r = await c.post(f"/v1/jobs/{job_id}/cancel")
         assert r.status_code in (200, 202), r.text
         gate.tokens.release()
-        await until(lambda: gate.held == 0)
+        await until(lambda: gate.held == 0, timeout=20)

@@ -22,11 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import pytest
 from isomarch.server.render.exr import decode_exr
 
 from ..render.helpers import MINIMAL
-from .helpers import free_port
+from .helpers import free_port, wait_until_serving
 
 SERVER = Path(sys.executable).with_name("isomarch-server")
 
@@ -47,17 +46,7 @@ def serving(data_dir: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            if proc.poll() is not None:
-                pytest.fail(f"the server exited {proc.returncode}:\n{_log(data_dir, port)}")
-            try:
-                if httpx.get(f"{base}/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the server did not come up within 60 s"
-            time.sleep(0.1)
+        wait_until_serving(proc, base, lambda: _log(data_dir, port))
         yield base, proc
     finally:
         if proc.poll() is None:

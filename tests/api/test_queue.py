@@ -9,17 +9,13 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
-from contextlib import asynccontextmanager
 from typing import Any
 
-import httpx
 import pytest
-from fastapi import FastAPI
 from isomarch.server.render.engine import Renderer
 from isomarch.server.render.exr import decode_exr
 
-from .helpers import SCENE, scene
+from .helpers import SCENE, scene, serving, until
 
 pytestmark = pytest.mark.anyio
 
@@ -27,21 +23,6 @@ pytestmark = pytest.mark.anyio
 @pytest.fixture
 def anyio_backend() -> str:
     return "asyncio"
-
-
-@asynccontextmanager
-async def serving(app: FastAPI) -> AsyncIterator[httpx.AsyncClient]:
-    async with app.router.lifespan_context(app):
-        transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://test") as c:
-            yield c
-
-
-async def until(cond: Callable[[], bool], timeout: float = 10.0) -> None:
-    t0 = time.monotonic()
-    while not cond():
-        assert time.monotonic() - t0 < timeout, "condition not reached"
-        await asyncio.sleep(0.01)
 
 
 class Gated:

@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import httpx
 import pytest
 from isomarch.server.render.exr import decode_exr
 
-from .helpers import SCENE, free_port, scene
+from .helpers import SCENE, free_port, scene, wait_until_serving
 
 SERVER = Path(sys.executable).with_name("isomarch-server")
 
@@ -41,20 +40,10 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
     try:
-        while True:
-            if proc.poll() is not None:
-                out = proc.stdout.read().decode() if proc.stdout else ""
-                pytest.fail(f"the server exited {proc.returncode} at start-up:\n{out}")
-            try:
-                if httpx.get(f"{base}/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail("the server did not come up within 60 s")
-            time.sleep(0.2)
+        wait_until_serving(
+            proc, base, lambda: proc.stdout.read().decode() if proc.stdout else ""
+        )
     except BaseException:
         proc.kill()
         proc.wait()
@@ -136,16 +125,11 @@ def test_every_log_line_has_a_timestamp(tmp_path: Path) -> None:
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the server did not come up within 60 s"
-            time.sleep(0.2)
+        wait_until_serving(
+            proc,
+            f"http://127.0.0.1:{port}",
+            lambda: proc.stdout.read().decode() if proc.stdout else "",
+        )
         httpx.get(f"http://127.0.0.1:{port}/v1/nothing", timeout=5)
     finally:
         proc.send_signal(signal.SIGINT)

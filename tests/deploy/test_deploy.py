@@ -26,7 +26,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 import tomllib
 import zipfile
 from collections.abc import Iterator
@@ -34,6 +33,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.api.helpers import free_port
 from tests.deploy.helpers import (
     COMPOSE_FILES,
     COMPOSE_HOST_A,
@@ -51,27 +51,12 @@ from tests.deploy.helpers import (
     load_compose,
     variables,
 )
+from tests.jobs.farm_helpers import wait_for
 
 VENV_BIN = Path(sys.executable).parent
 SERVER_EXE = VENV_BIN / "isomarch-server"
 LOCK = DOCKER / "requirements.lock"
 FARM_MD = ROOT / "docs" / "farm.md"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_for(pred, timeout: float, what: str, every: float = 0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(every)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 # ===================================================================== compose: variables
@@ -475,7 +460,7 @@ def _compose_redis(tmp_path: Path, password: str) -> Iterator[int]:
     svc = load_compose(COMPOSE_ONE_HOST, env={**REQUIRED_ENV, "REDIS_PASSWORD": password})
     command = svc["services"]["redis"]["command"]
     assert command[:2] == ["sh", "-c"]
-    port = _free_port()
+    port = free_port()
     script = (
         command[2]
         .replace("/tmp/redis-auth.conf", str(tmp_path / "redis-auth.conf"))
@@ -487,7 +472,7 @@ def _compose_redis(tmp_path: Path, password: str) -> Iterator[int]:
     proc = subprocess.Popen(["sh", "-c", script], env=env, stdout=log, stderr=subprocess.STDOUT)
     log.close()
     try:
-        _wait_for(lambda: proc.poll() is not None or _port_open(port), 10, "redis-server to listen")
+        wait_for(lambda: proc.poll() is not None or _port_open(port), 10, "redis-server to listen")
         assert proc.poll() is None, (tmp_path / "redis.log").read_text()
         yield port
     finally:
@@ -565,18 +550,18 @@ def test_the_worker_probe_follows_a_real_worker(tmp_path: Path) -> None:
         log.close()
         pid = str(worker.pid)
         try:
-            code, line = _wait_for(
+            code, line = wait_for(
                 lambda: (r := _probe("worker", "--pid", pid))[0] == 0 and r, 30, "a healthy worker"
             )
             assert "heartbeat live" in line and ":***@" in line and password not in line
             # a frozen worker stops beating: unhealthy within its lease (1 s)
             os.kill(worker.pid, signal.SIGSTOP)
-            code, line = _wait_for(
+            code, line = wait_for(
                 lambda: (r := _probe("worker", "--pid", pid))[0] == 1 and r, 5, "unhealthy"
             )
             assert "no live heartbeat" in line
             os.kill(worker.pid, signal.SIGCONT)
-            _wait_for(lambda: _probe("worker", "--pid", pid)[0] == 0, 5, "healthy again")
+            wait_for(lambda: _probe("worker", "--pid", pid)[0] == 0, 5, "healthy again")
             # the probe of a container running no worker, and of a process that is not one
             assert _probe("worker", "--pid", str(os.getpid()))[0] == 1
         finally:
@@ -591,14 +576,14 @@ def test_the_worker_probe_follows_a_real_worker(tmp_path: Path) -> None:
 def _serving(app) -> Iterator[int]:
     import uvicorn
 
-    port = _free_port()
+    port = free_port()
     server = uvicorn.Server(
         uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
     )
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     try:
-        _wait_for(lambda: server.started, 20, "uvicorn to start")
+        wait_for(lambda: server.started, 20, "uvicorn to start")
         yield port
     finally:
         server.should_exit = True

@@ -7,7 +7,6 @@ import copy
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -25,6 +24,7 @@ from isomarch.server.jobs.backend import FrameReport, FrameTask, frame_output
 from isomarch.server.jobs.model import JobDocument
 from isomarch.server.jobs.states import FrameState, FrameStatus
 
+from tests.api.helpers import free_port
 from tests.render.helpers import MINIMAL
 
 REDIS_MISSING = "redis-server not installed (Debian package redis-server); farm tests skipped"
@@ -92,12 +92,6 @@ def march_scene(
     doc["field"]["noise"]["octaves"] = octaves
     doc["render"] = {"method": "march", "march": {"steps": steps}}
     return doc
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(pred: Callable[[], Any], timeout: float, what: str, every: float = 0.05) -> Any:

@@ -33,12 +33,12 @@ from isomarch.server.render.engine import Renderer
 from isomarch.server.render.exr import decode_exr
 from isomarch.server.render.scene import Scene
 
+from tests.api.helpers import free_port
 from tests.jobs.conftest import run_to_end
 from tests.jobs.farm_helpers import (
     MiniManager,
     Workers,
     animation,
-    free_port,
     redis_server,
     require_redis_server,
     slow_scene,

@@ -31,13 +31,13 @@ from isomarch.server.jobs.manager import Event, JobManager
 from isomarch.server.jobs.states import FrameState, JobState
 from isomarch.server.render.engine import Renderer
 
+from tests.api.helpers import free_port
 from tests.jobs.conftest import run_to_end
 from tests.jobs.farm_helpers import (
     MiniManager,
     RedisServer,
     Workers,
     animation,
-    free_port,
     march_scene,
     require_redis_server,
     stop_process,

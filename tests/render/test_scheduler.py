@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import asyncio
 import threading
-import time
 from typing import Any
 
 import pytest
 from isomarch.server.render.scheduler import QueueFull, RenderTimedOut, Scheduler
+
+from tests.api.helpers import until
 
 pytestmark = pytest.mark.anyio
 
@@ -38,13 +39,6 @@ class Turnstile:
 
     def render(self, scene: Any, cancel: Any = None, *, field: Any = None) -> Any:
         raise AssertionError("the scheduler itself never renders")
-
-
-async def until(cond, timeout: float = 10.0) -> None:
-    t0 = time.monotonic()
-    while not cond():
-        assert time.monotonic() - t0 < timeout, "condition not reached"
-        await asyncio.sleep(0.005)
 
 
 def batch(s: Scheduler, dev: Turnstile, name: str, priority: int = 0) -> None:

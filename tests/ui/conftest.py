@@ -18,15 +18,13 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
 
-from tests.api.helpers import free_port
+from tests.api.helpers import free_port, wait_until_serving
 
 SERVER = Path(sys.executable).with_name("isomarch-server")
 
@@ -118,18 +116,7 @@ def serve(data: Path, **env: str) -> Iterator[str]:
         )
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            if proc.poll() is not None:
-                pytest.fail(f"the server exited {proc.returncode}:\n{log.read_text()}")
-            try:
-                if httpx.get(f"{base}/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail("the server did not come up within 60 s")
-            time.sleep(0.2)
+        wait_until_serving(proc, base, log.read_text)
         yield base
     finally:
         proc.send_signal(signal.SIGINT)
