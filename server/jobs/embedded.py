@@ -19,7 +19,6 @@ import logging
 import os
 import socket
 import threading
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -116,12 +115,8 @@ class LocalBackend:
         self._shutdown.set()
         mine = self._prefix
         self.scheduler.drop(lambda key: key.startswith(mine))
-        t_end = time.monotonic() + 30
-        while self.scheduler.batch_busy(lambda key: key.startswith(mine)):
-            if time.monotonic() > t_end:
-                log.warning("a frame of the embedded backend did not stop within 30 s")
-                break
-            time.sleep(0.01)
+        if not self.scheduler.wait_batch_done(lambda key: key.startswith(mine), 30):
+            log.warning("a frame of the embedded backend did not stop within 30 s")
         if self._own:
             self.scheduler.stop()
         self._report = None

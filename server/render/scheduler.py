@@ -341,6 +341,12 @@ class Scheduler:
         with self._cond:
             return sum(1 for k in self._busy if keys(k))
 
+    def wait_batch_done(self, keys: Callable[[str], bool], timeout: float) -> bool:
+        """Waits until no batch item whose key ``keys`` accepts is on a device (True), or
+        ``timeout`` s have passed (False)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: not any(keys(k) for k in self._busy), timeout)
+
     # ------------------------------------------------------------------ the devices' threads
     def _take(self, index: int, stop: threading.Event) -> _Interactive[Any] | _Batch | None:
         with self._cond:
