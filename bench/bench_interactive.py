@@ -15,7 +15,9 @@ scheduler's promise. The baseline is the frame time measured in the same run.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
+import sys
 import tempfile
 import time
 from datetime import date
@@ -23,20 +25,20 @@ from pathlib import Path
 
 import httpx
 from fastapi.testclient import TestClient
-from isomarch.server.app import create_app
-from isomarch.server.render.engine import Renderer
-from isomarch.server.settings import Settings
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from isomarch.server.app import create_app  # noqa: E402
+from isomarch.server.render.engine import Renderer  # noqa: E402
+from isomarch.server.settings import Settings  # noqa: E402
+from render.helpers import MINIMAL  # noqa: E402
 
 
 def base_scene(width: int, height: int) -> dict:
-    return {
-        "mesh": {"vertices": [[-0.4, 0, 0], [0.4, 0, 0]], "radius": 0.7, "strength": 1.0},
-        "field": {"falloff": "soft", "threshold": 0.3,
-                  "noise": {"amplitude": 0.2, "frequency": 3.0, "octaves": 2}},
-        "camera": {"position": [0, 0, 4], "look_at": [0, 0, 0], "fov_y_deg": 40,
-                   "width": width, "height": height},
-        "render": {"grid": {"resolution": 160}},
-    }
+    """FIELD.md's minimal document at ``width`` x ``height`` (the service's default grid)."""
+    doc = copy.deepcopy(MINIMAL)
+    doc["camera"].update(width=width, height=height)
+    return doc
 
 
 def main() -> None:
