@@ -93,6 +93,10 @@ class PeakRss:
         return (self.peak - self.base) / 1e6
 
 
+#: the job manager's dispatch thread (server/jobs/manager.py)
+DISPATCHER_THREAD = "isomarch-jobs-dispatch"
+
+
 class Work:
     """What a submission validates and builds, counted while the block runs: the JSON text
     each scene model validates (a section, or a whole scene), how often the big mesh's
@@ -114,7 +118,11 @@ class Work:
         merge = model.merge_patch
 
         def counted_merge(target: Any, patch: Any) -> Any:
-            if _holds_the_mesh(target):
+            # the job manager's dispatcher builds each frame's scene when it sends it to a
+            # worker, which may start before the POST returns: that is the render's work, not
+            # the submission's
+            on_dispatcher = threading.current_thread().name == DISPATCHER_THREAD
+            if _holds_the_mesh(target) and not on_dispatcher:
                 self.expansions += 1
             return merge(target, patch)
 
