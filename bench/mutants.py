@@ -165,8 +165,17 @@ MUTANTS: list[Mutant] = [
         original="lam += fabs(sq.x) * 2.0f * sqrt(v.w)",
         replacement="lam += fabs(sq.x) * 0.5f * sqrt(v.w)",
         tests=("tests/kernels/test_lipschitz.py",),
-        why="im_lipschitz: a bound a quarter of the slope lets segment tracing step over a "
-        "crossing",
+        why="im_segment_bounds: a bound a quarter of the slope lets segment tracing step over "
+        "a crossing",
+    ),
+    Mutant(
+        name="curvature-quartered",
+        file="kernels/im_segment.cl",
+        original="m2 += fabs(sq.x) * 2.0f * v.w",
+        replacement="m2 += fabs(sq.x) * 0.5f * v.w",
+        tests=("tests/kernels/test_lipschitz.py",),
+        why="im_segment_bounds: a bound on |F''| a quarter of the truth makes the second-order "
+        "safe step longer than safe",
     ),
     Mutant(
         name="newton-unconfirmed",

@@ -16,7 +16,7 @@
 #if IM_NOISE
 #define IM_NOISE_ARGS                                                                          \
     , __global const float4 *noise_off, const float noise_amp, const float noise_gain,        \
-        const int noise_octaves, const float2 noise_lip
+        const int noise_octaves, const float4 noise_lip
 #define IM_NOISE_FILL(f)                                                                       \
     (f).noise_off = noise_off; (f).noise_amp = noise_amp; (f).noise_gain = noise_gain;        \
     (f).noise_octaves = noise_octaves; (f).noise_lip = noise_lip;
@@ -256,21 +256,29 @@ __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const i
 }
 
 /* The no-miss mode in a cell its bound cannot rule out: the first crossing of F on [ta, tb] by
- * segment tracing, or -1 with *in F's side at tb. A side of F at ta other than the one the ray
- * carries (*in, -1: not known yet) is a crossing on the entry face, refined around it. */
+ * segment tracing, or -1 with *in F's side at tb. A trace that ended at ta (the cell before was
+ * traced too, *s is there) goes on from its state; otherwise F is evaluated at ta, and a side
+ * other than the one the ray carries (*in, -1: not known yet) is a crossing on the entry face,
+ * refined around it. */
 inline float im_grid_trace(const im_field_t *fld, im_ray_t r, float ta, float tb, int *in,
-                           float cell, float t_min, int refine_iters, float4 *gn, int *cost)
+                           im_seg_state_t *s, float cell, float t_min, int refine_iters,
+                           float4 *gn, int *cost)
 {
-    float ga = im_g(fld, r, ta);
-    ++*cost;
-    int side = ga > 0.0f;
-    if (*in >= 0 && side != *in) {
-        float t = im_grid_hit(fld, r, ta, *in, cell, t_min, max(refine_iters, 1), gn, cost);
-        if (t >= 0.0f) return t;
+    if (s->t != ta) {
+        float3 grad;
+        s->t = ta;
+        s->g = im_g_slope(fld, r, ta, &grad, &s->slope);
+        s->delta = tb - ta;
+        ++*cost;
+        int side = s->g > 0.0f;
+        if (*in >= 0 && side != *in) {
+            float t = im_grid_hit(fld, r, ta, *in, cell, t_min, max(refine_iters, 1), gn, cost);
+            if (t >= 0.0f) return t;
+        }
+        *in = side;
     }
-    *in = side;
-    return im_segment_trace(fld, r, ta, tb, side, ga, tb - ta, IM_NO_MISS_STEP * cell,
-                            IM_NO_MISS_MAX_STEPS, refine_iters + 8, IM_REFINE_TOL * cell, cost);
+    return im_segment_trace(fld, r, s, tb, *in, IM_NO_MISS_STEP * cell, IM_NO_MISS_MAX_STEPS,
+                            refine_iters + 8, IM_REFINE_TOL * cell, cost);
 }
 #endif
 
@@ -322,6 +330,10 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
         int3 blo = (int3)(0), bhi = bdims.xyz - 1;
         im_dda_init(&bd, r, t0, bsize, blo, bhi);
         int in = -1;
+#if IM_NO_MISS
+        im_seg_state_t seg; /* the segment trace of the last traced cell */
+        seg.t = -INFINITY;
+#endif
         for (int guard = bdims.x + bdims.y + bdims.z + 3; guard > 0; --guard) {
             float tb_out = fmin(im_dda_exit(&bd), t1);
             int slot = brick_table[(bd.cell.z * bdims.y + bd.cell.y) * bdims.x + bd.cell.x];
@@ -353,7 +365,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                         } else {
                             /* alive or maybe: F itself, with Lipschitz-safe steps; the ray's
                              * side is F's own, proven at every cell it passed */
-                            hit = im_grid_trace(&fld, r, cd.t, tc_out, &in, cell, t0,
+                            hit = im_grid_trace(&fld, r, cd.t, tc_out, &in, &seg, cell, t0,
                                                 refine_iters, &gn, &cost);
                             if (hit >= 0.0f) break;
                         }
@@ -454,11 +466,14 @@ __kernel void im_render_segment(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float4 box_
     float t0 = t_near, t1 = t_far, hit = -1.0f;
     int cost = 0;
     if (im_clip_box(r, (float3)(0.0f), box_hi.xyz, &t0, &t1)) {
-        float ga = im_g(&fld, r, t0);
+        float3 grad;
+        im_seg_state_t s;
+        s.t = t0;
+        s.g = im_g_slope(&fld, r, t0, &grad, &s.slope);
+        s.delta = 0.0625f * fmax(box_hi.x, fmax(box_hi.y, box_hi.z));
         ++cost;
-        float longest = fmax(box_hi.x, fmax(box_hi.y, box_hi.z));
-        hit = im_segment_trace(&fld, r, t0, t1, ga > 0.0f, ga, 0.0625f * longest, h_min,
-                               max_steps, iters, 1e-3f * h_min, &cost);
+        hit = im_segment_trace(&fld, r, &s, t1, s.g > 0.0f, h_min, max_steps, iters,
+                               1e-3f * h_min, &cost);
     }
     IM_WRITE_PIXEL(fld, r, hit, cost);
 }

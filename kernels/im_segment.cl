@@ -16,15 +16,39 @@ inline float im_dk_sqrtq_bound(float qn, float qf, float b)
 #endif
 }
 
-/* A Lipschitz bound of F along the unit ray r over [t0, t1], from the vertices of `bin` (the
- * segment lies in that bin). Each term is bounded over the segment's bounding box: its slope by
- * its steepest value, the density by the box bounds of im_box_bounds; with noise F = D N gives
- * |F'| <= |D'| max|N| + max|D| |N'|. Relative slack 1e-4 covers float32 rounding. */
-inline float im_lipschitz(const im_field_t *fld, int bin, im_ray_t r, float t0, float t1)
+/* max over q in [qn, qf] of 2 q |k''(q)| + |k'(q)|: with q(t) = |o + t d - v|^2 / R^2 along a
+ * unit ray, |d2/dt2 k(q(t))| = |k'' q'^2 + k' q''| <= (2 / R^2)(2 q |k''| + |k'|) since
+ * q'^2 <= 4 q / R^2 and q'' = 2 / R^2. INFINITY where the slope of a term can jump (linear's
+ * centre and rim, inverse_square's floor): no second-order bound there. */
+inline float im_d2k_bound(float qn, float qf, float b)
+{
+#if IM_FALLOFF == IM_FALLOFF_LINEAR
+    return INFINITY;
+#elif IM_FALLOFF == IM_FALLOFF_SOFT
+    float q = clamp(1.0f / 3.0f, qn, qf); /* (1 - q)(3 + 9 q), largest at q = 1/3 */
+    return (1.0f - q) * (3.0f + 9.0f * q);
+#elif IM_FALLOFF == IM_FALLOFF_WYVILL
+    float q = clamp(17.0f / 36.0f, qn, qf); /* (22 + 34 q - 36 q^2) / 9 */
+    return (22.0f + q * (34.0f - 36.0f * q)) * (1.0f / 9.0f);
+#elif IM_FALLOFF == IM_FALLOFF_BLINN
+    float q = clamp(0.5f / b, qn, qf); /* b exp(-b q)(1 + 2 b q), largest at q = 1 / (2 b) */
+    return b * exp(-b * q) * (1.0f + 2.0f * b * q);
+#else
+    return qn > IM_Q_FLOOR ? 5.0f / (qn * qn) : INFINITY; /* 5 / q^2 */
+#endif
+}
+
+/* Bounds of F along the unit ray r over [t0, t1], from the vertices of `bin` (the segment lies
+ * in that bin): x, a Lipschitz bound (|F'| <= x), y, a bound on |F''| (INFINITY where none
+ * holds). Each term is bounded over the segment's bounding box: its slope by its steepest
+ * value, the density by the box bounds of im_box_bounds; with noise F = D N gives
+ * |F'| <= |D'| max|N| + max|D| |N'| and |F''| <= |D''| max|N| + 2 |D'| |N'| + max|D| |N''|.
+ * Relative slack 1e-4 (1e-3 on F'') covers float32 rounding. */
+inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, float t0, float t1)
 {
     float3 a = im_at(r, t0), c = im_at(r, t1);
     float3 blo = fmin(a, c), bhi = fmax(a, c);
-    float lam = 0.0f;
+    float lam = 0.0f, m2 = 0.0f;
 #if IM_NOISE
     float dmax = 0.0f;
 #endif
@@ -37,15 +61,36 @@ inline float im_lipschitz(const im_field_t *fld, int bin, im_ray_t r, float t0, 
             continue;
         qf = fmin(qf, sq.y);
         lam += fabs(sq.x) * 2.0f * sqrt(v.w) * im_dk_sqrtq_bound(qn, qf, fld->sharpness);
+        m2 += fabs(sq.x) * 2.0f * v.w * im_d2k_bound(qn, qf, fld->sharpness);
 #if IM_NOISE
         dmax += fabs(sq.x) * im_k(qn, fld->sharpness);
 #endif
     }
 #if IM_NOISE
     float3 ad = fabs(r.d);
-    lam = lam * fld->noise_lip.x + dmax * fld->noise_lip.y * (ad.x + ad.y + ad.z);
+    float l1 = ad.x + ad.y + ad.z;
+    float n1 = fld->noise_lip.y * l1;
+    float n2 = fld->noise_lip.z + fld->noise_lip.w * fmax(l1 * l1 - 1.0f, 0.0f);
+    float nmax = fld->noise_lip.x;
+    m2 = m2 * nmax + 2.0f * lam * n1 + dmax * n2;
+    lam = lam * nmax + dmax * n1;
 #endif
-    return lam * 1.0001f;
+    return (float2)(lam * 1.0001f, m2 * 1.001f);
+}
+
+/* The longest h such that g cannot reach 0 on [t, t + h] given g and its slope at t and
+ * |g''| <= m2 there: |g(t + h)| >= |g| + u h - m2 h^2 / 2 with u the slope away from 0. Near a
+ * transversal root this is a Newton step short by m2 x^2 / |slope|, so steps close in
+ * quadratically where first-order steps shrink by a constant factor. 0 without a bound. */
+inline float im_safe_step2(float g, float slope, float m2)
+{
+    if (!(m2 < INFINITY) || !(fabs(slope) < INFINITY))
+        return 0.0f;
+    float a = fabs(g), u = g > 0.0f ? slope : -slope;
+    float s = sqrt(u * u + 2.0f * m2 * a);
+    if (u >= 0.0f)
+        return m2 > 0.0f ? (u + s) / m2 : INFINITY;
+    return 2.0f * a / (s - u);
 }
 
 /* t where the ray leaves the bin holding o + t d (bins are cubes of edge 1 / inv_bin). */
@@ -60,23 +105,32 @@ inline float im_bin_exit(const im_field_t *fld, im_ray_t r, float t, int *bin)
     return im_clip_box(r, lo, lo + size, &t0, &t1) ? t1 : t;
 }
 
-/* The first crossing of F = T on [ta, tb] starting on side `in` (1: F > T at ta), or -1.
- * Each step is at most |F - T| / L with L the Lipschitz bound over the segment ahead, so F
- * cannot cross within it; where that is below h_min (a ray grazing the surface) the ray steps
- * h_min and looks at the side: only a pocket thinner than h_min can be missed. `delta` is the
- * first segment tried; a crossing is polished by regula falsi to `tol`. */
-inline float im_segment_trace(const im_field_t *fld, im_ray_t r, float ta, float tb, int in,
-                              float ga, float delta, float h_min, int max_steps, int iters,
-                              float tol, int *cost)
+/* Where a segment trace stands: at t, g = F - T and its slope (NAN: not known), and the next
+ * segment to try. A trace that ends without a crossing leaves it at its end, so a trace that
+ * goes on from there (the no-miss mode's next cell) needs no new evaluation. */
+typedef struct {
+    float t, g, slope, delta;
+} im_seg_state_t;
+
+/* The first crossing of F = T on [s->t, tb] starting on side `in` (1: F > T at s->t), or -1
+ * with *s at tb. Each step is at most the longer of |F - T| / L (L the Lipschitz bound over the
+ * segment ahead) and im_safe_step2's second-order safe step (F's slope at the point, the bound
+ * on |F''|), so F cannot cross within it; where that is below h_min (a ray grazing the surface)
+ * the ray steps h_min and looks at the side: only a pocket thinner than h_min can be missed. A
+ * crossing is polished by regula falsi to `tol`. */
+inline float im_segment_trace(const im_field_t *fld, im_ray_t r, im_seg_state_t *s, float tb,
+                              int in, float h_min, int max_steps, int iters, float tol,
+                              int *cost)
 {
-    float t = ta, g = ga;
+    float t = s->t, g = s->g, slope = s->slope, delta = s->delta;
     for (int k = 0; k < max_steps && t < tb; ++k) {
         int bin;
         float t_bin = im_bin_exit(fld, r, t, &bin);
         float t_seg = fmin(fmin(t + delta, tb), fmax(t_bin, t + h_min));
-        float lam = im_lipschitz(fld, bin, r, t, t_seg);
+        float2 bound = im_segment_bounds(fld, bin, r, t, t_seg);
         ++*cost;
-        float safe = lam > 0.0f ? fabs(g) / lam : INFINITY;
+        float safe = bound.x > 0.0f ? fabs(g) / bound.x : INFINITY;
+        safe = fmax(safe, im_safe_step2(g, slope, bound.y));
         float step;
         if (safe >= t_seg - t) {
             step = t_seg - t;
@@ -86,12 +140,18 @@ inline float im_segment_trace(const im_field_t *fld, im_ray_t r, float ta, float
             delta = fmax(2.0f * safe, h_min);
         }
         float tn = fmin(t + step, tb);
-        float gn = im_g(fld, r, tn);
+        float3 grad;
+        float gn = im_g_slope(fld, r, tn, &grad, &slope);
         ++*cost;
         if ((gn > 0.0f) != in)
             return im_illinois(fld, r, t, tn, g, gn, iters, tol, cost);
         t = tn;
         g = gn;
     }
+    /* max_steps spent short of tb: the state is not at tb, so nothing may go on from it */
+    s->t = t < tb ? -INFINITY : t;
+    s->g = g;
+    s->slope = slope;
+    s->delta = delta;
     return -1.0f;
 }

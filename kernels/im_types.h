@@ -18,7 +18,9 @@ typedef struct {
     float noise_amp;                  /* a */
     float noise_gain;                 /* g */
     int noise_octaves;                /* O */
-    float2 noise_lip;                 /* x: max |1 + a fbm|, y: its slope along an axis (times |d|_1 along d) */
+    float4 noise_lip;                 /* x: max |1 + a fbm|; y: its slope along an axis (times
+                                       * |d|_1 along d); z, w: its second derivative along d is
+                                       * at most z + w (|d|_1^2 - 1) */
 #endif
 } im_field_t;
 

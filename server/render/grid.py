@@ -23,7 +23,7 @@ import pyopencl.cltypes as clt
 from . import prep as P
 from .device import Device, RenderCancelled, i4
 from .lattice import world_lattice
-from .noise import PERLIN_SLOPE_BOUND
+from .noise import PERLIN_CURV_AA, PERLIN_CURV_AB, PERLIN_SLOPE_BOUND
 from .program import BuiltProgram
 from .scene import Scene
 from .spec import BRICK, MASK_WORDS, SLOT_INSIDE, SLOT_OUTSIDE, KernelSpec
@@ -130,16 +130,25 @@ def field_args(
             offs[o, :3] = np.mod(scale * prep.origin + np.asarray(nz.offset), 256.0)
             offs[o, 3] = scale
         # the reference's slope bound of the noise factor along an axis (PERLIN_SLOPE_BOUND
-        # per octave); along a direction d it is that times |d|_1
+        # per octave); along a direction d it is that times |d|_1. Its second derivative along
+        # d is at most curv * (PERLIN_CURV_AA + PERLIN_CURV_AB (|d|_1^2 - 1)).
         slope = nz.amplitude * PERLIN_SLOPE_BOUND * sum(
             nz.gain**o * nz.frequency * nz.lacunarity**o for o in range(nz.octaves)
+        )
+        curv = nz.amplitude * sum(
+            nz.gain**o * (nz.frequency * nz.lacunarity**o) ** 2 for o in range(nz.octaves)
         )
         args += [
             dev.buf(offs),
             np.float32(nz.amplitude),
             np.float32(nz.gain),
             np.int32(nz.octaves),
-            clt.make_float2(max(abs(v) for v in prep.noise_range), slope),
+            clt.make_float4(
+                max(abs(v) for v in prep.noise_range),
+                slope,
+                curv * PERLIN_CURV_AA,
+                curv * PERLIN_CURV_AB,
+            ),
         ]
     return args
 

@@ -56,6 +56,18 @@ PERM.setflags(write=False)
 #: equal at t = 1/2), as does |r_z|. With fade' <= 15/8: |dperlin/dx| <= 15/8 * 3 + 1.
 PERLIN_SLOPE_BOUND = 6.625
 
+#: Bounds on perlin's second derivatives, everywhere: |d2 perlin / d x_a^2| <= PERLIN_CURV_AA and
+#: |d2 perlin / d x_a d x_b| <= PERLIN_CURV_AB (a != b), so along a unit direction u the second
+#: derivative is at most PERLIN_CURV_AA + PERLIN_CURV_AB (|u|_1^2 - 1). In a cell, d2/dx_a^2 =
+#: sum_c d2W_c/dx_a^2 (g_c . r_c) + 2 sum_c dW_c/dx_a g_c,a; with |fade''| <= 5/sqrt(3) and the
+#: weighted sums of |r| above (1 each for |r_x|, |r_y|, |r_z|), the first sum is at most
+#: 3 * 5/sqrt(3), the second 2 * 15/8 * 2. d2/dx_a dx_b = sum_c d2W_c/dx_a dx_b (g_c . r_c) +
+#: sum_c (dW_c/dx_a g_c,b + dW_c/dx_b g_c,a): |d2W_c/dx_a dx_b| = fade'(f_a) fade'(f_b) W^z_c,
+#: whose sums against |r_a|, |r_b|, |r_z| are 2 each, so the first sum is at most 6 (15/8)^2, the
+#: second 2 * 15/8 * 2.
+PERLIN_CURV_AA = 3.0 * 5.0 / 3.0**0.5 + 7.5
+PERLIN_CURV_AB = 6.0 * (15.0 / 8.0) ** 2 + 7.5
+
 _P = PERM.astype(np.intp)  # indexing table; sums like PERM[X] + Y must not wrap at 256
 
 

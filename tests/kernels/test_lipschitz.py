@@ -1,8 +1,9 @@
-"""The Lipschitz bound segment tracing rests on (kernels/im_segment.cl `im_lipschitz`): over any
-segment inside one vertex bin, |F(t) - F(s)| <= L |t - s|, checked against dense float64
-samples of the true field (every falloff, noise on and off, negative strengths, far from the
-origin). A bound that is too small lets a step jump over a crossing: the one way segment
-tracing, and the grid's no-miss mode, can miss."""
+"""The bounds segment tracing rests on (kernels/im_segment.cl `im_segment_bounds`): over any
+segment inside one vertex bin, |F(t) - F(s)| <= L |t - s| and |F''| <= M, checked against dense
+float64 samples of the true field (every falloff, noise on and off, negative strengths, far from
+the origin). A bound that is too small lets a step jump over a crossing: the one way segment
+tracing, and the grid's no-miss mode, can miss. Perlin's own second-derivative constants
+(noise.PERLIN_CURV_AA/AB) are checked against finite differences of the float64 noise."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from isomarch.server.render.spec import BRICK, KernelSpec, kernel_dir
 SRC = r"""
 #include "im_entry.cl"
 __kernel void t_lip(IM_FIELD_ARGS, __global const float4 *o, __global const float4 *d,
-                    __global const float2 *seg, __global float *out, __global int *bins)
+                    __global const float2 *seg, __global float2 *out, __global int *bins)
 {
     int k = get_global_id(0);
     IM_FIELD_FILL(fld);
@@ -31,8 +32,8 @@ __kernel void t_lip(IM_FIELD_ARGS, __global const float4 *o, __global const floa
     float t_exit = im_bin_exit(&fld, r, seg[k].x, &bin);
     float t1 = fmin(seg[k].y, t_exit);
     bins[k] = t1 > seg[k].x ? bin : -1;
-    out[k] = im_lipschitz(&fld, bin, r, seg[k].x, t1);
-    out[k] = t1 > seg[k].x ? out[k] : -1.0f;
+    out[k] = im_segment_bounds(&fld, bin, r, seg[k].x, t1);
+    out[k] = t1 > seg[k].x ? out[k] : (float2)(-1.0f);
     if (t1 > seg[k].x) ((__global float2 *)seg)[k].y = t1;
 }
 """
@@ -85,7 +86,7 @@ def test_lipschitz_bound_holds_on_dense_samples(renderer, case):
     d[:, :3] = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
     seg = np.zeros((n, 2), np.float32)
     seg[:, 1] = rng.uniform(0.01, 0.4, n) * float(np.max(prep.box_hi))
-    out = np.empty(n, np.float32)
+    out = np.empty((n, 2), np.float32)
     binsel = np.empty(n, np.int32)
     seg_buf = cl.Buffer(renderer.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
                         hostbuf=seg)
@@ -95,19 +96,59 @@ def test_lipschitz_bound_holds_on_dense_samples(renderer, case):
     kern(renderer.queue, (n,), None, *fargs, buf(o), buf(d), seg_buf, ob, bb)
     cl.enqueue_copy(renderer.queue, out, ob)
     cl.enqueue_copy(renderer.queue, seg, seg_buf)
-    checked = 0
-    worst = 0.0
+    checked = curved = 0
+    worst = worst2 = 0.0
     for k in range(n):
-        if out[k] < 0:
+        lip, m2 = float(out[k, 0]), float(out[k, 1])
+        if lip < 0:
             continue
         ts = np.linspace(seg[k, 0], seg[k, 1], 401)
+        h = ts[1] - ts[0]
         pts = o[k, :3].astype(np.float64) + ts[:, None] * d[k, :3].astype(np.float64)
         f = field_value(pts + prep.origin, scene)
         slope = np.max(np.abs(np.diff(f)) / np.diff(ts))
         # float32 rounding of F (2e-5 of its scale) over one sample spacing is not a slope
-        noise_floor = 4e-5 * max(np.abs(f).max(), 0.3) / (ts[1] - ts[0])
-        assert slope <= out[k] * (1 + 1e-3) + noise_floor, (k, slope, out[k])
-        worst = max(worst, slope / out[k]) if out[k] > 0 else worst
+        scale = max(np.abs(f).max(), 0.3)
+        noise_floor = 4e-5 * scale / h
+        assert slope <= lip * (1 + 1e-3) + noise_floor, (k, slope, lip)
+        worst = max(worst, slope / lip) if lip > 0 else worst
         checked += 1
+        if falloff == "linear":
+            # no term on the segment: F = 0 there, else linear's kinks admit no such bound
+            assert m2 == (np.inf if lip > 0 else 0.0), (k, lip, m2)
+            continue
+        if not np.isfinite(m2):
+            continue
+        # second differences of the float64 samples: each is F'' somewhere in its two spacings
+        curv = np.max(np.abs(f[2:] - 2 * f[1:-1] + f[:-2])) / h**2
+        assert curv <= m2 * (1 + 1e-3) + 1e-9 * scale / h**2, (k, curv, m2)
+        worst2 = max(worst2, curv / m2) if m2 > 0 else worst2
+        curved += 1
     assert checked > n // 2
     assert worst > 0.02, "the bound should not be absurdly loose either"
+    if falloff != "linear":
+        assert curved > n // 2
+        assert worst2 > 0.01, "the second-order bound should not be absurdly loose either"
+
+
+def test_perlin_curvature_constants_bound_the_noise():
+    """Dense finite differences of the float64 noise stay within PERLIN_CURV_AA (one axis twice)
+    and PERLIN_CURV_AB (two axes) at random points, and come within 3x and 5x of them."""
+    from isomarch.server.render.noise import PERLIN_CURV_AA, PERLIN_CURV_AB, perlin
+
+    rng = np.random.default_rng(11)
+    p = rng.uniform(-20, 20, (20000, 3))
+    h = 1e-4
+    e = np.eye(3) * h
+    worst_aa = worst_ab = 0.0
+    for a in range(3):
+        faa = (perlin(p + e[a]) - 2 * perlin(p) + perlin(p - e[a])) / h**2
+        worst_aa = max(worst_aa, float(np.abs(faa).max()))
+        for b in range(a + 1, 3):
+            fab = (perlin(p + e[a] + e[b]) - perlin(p + e[a] - e[b]) - perlin(p - e[a] + e[b])
+                   + perlin(p - e[a] - e[b])) / (4 * h**2)
+            worst_ab = max(worst_ab, float(np.abs(fab).max()))
+    assert worst_aa <= PERLIN_CURV_AA, worst_aa
+    assert worst_ab <= PERLIN_CURV_AB, worst_ab
+    # measured 10.1 of 16.2 and 7.1 of 28.6: the mixed bound is the loose one
+    assert worst_aa > PERLIN_CURV_AA / 3 and worst_ab > PERLIN_CURV_AB / 5, (worst_aa, worst_ab)
