@@ -178,6 +178,15 @@ MUTANTS: list[Mutant] = [
         "safe step longer than safe",
     ),
     Mutant(
+        name="monotone-reach-newton",
+        file="kernels/im_segment.cl",
+        original="float h = 2.0f * a / (sqrt(disc) - u) * 1.001f",
+        replacement="float h = a / (-u) * 1.001f",
+        tests=("tests/kernels/test_lipschitz.py",),
+        why="im_monotone_reach: Newton's distance instead of the model's reach can end the "
+        "bracket before F's root, so the trace takes a later root or none",
+    ),
+    Mutant(
         name="newton-unconfirmed",
         file="kernels/im_trace.cl",
         original="    if ((ga > 0.0f) != before || (gb > 0.0f) == before)\n        return -1.0f;\n",

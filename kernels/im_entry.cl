@@ -256,15 +256,15 @@ __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const i
 }
 
 /* The no-miss mode in a cell its bound cannot rule out: the first crossing of F on [ta, tb] by
- * segment tracing, or -1 with *in F's side at tb. A trace that ended at ta (the cell before was
- * traced too, *s is there) goes on from its state; otherwise F is evaluated at ta, and a side
- * other than the one the ray carries (*in, -1: not known yet) is a crossing on the entry face,
- * refined around it. */
-inline float im_grid_trace(const im_field_t *fld, im_ray_t r, float ta, float tb, int *in,
-                           im_seg_state_t *s, float cell, float t_min, int refine_iters,
-                           float4 *gn, int *cost)
+ * segment tracing, or -1 with *in F's side where the trace stopped, at or past tb (up to t_max).
+ * A trace that already reached into the cell (*s at or past ta) goes on from its state;
+ * otherwise F is evaluated at ta, and a side other than the one the ray carries (*in, -1: not
+ * known yet) is a crossing on the entry face, refined around it. */
+inline float im_grid_trace(const im_field_t *fld, im_ray_t r, float ta, float tb, float t_max,
+                           int *in, im_seg_state_t *s, float cell, float t_min,
+                           int refine_iters, float4 *gn, int *cost)
 {
-    if (s->t != ta) {
+    if (!(s->t >= ta)) {
         float3 grad;
         s->t = ta;
         s->g = im_g_slope(fld, r, ta, &grad, &s->slope);
@@ -277,8 +277,8 @@ inline float im_grid_trace(const im_field_t *fld, im_ray_t r, float ta, float tb
         }
         *in = side;
     }
-    return im_segment_trace(fld, r, s, tb, *in, IM_NO_MISS_STEP * cell, IM_NO_MISS_MAX_STEPS,
-                            refine_iters + 8, IM_REFINE_TOL * cell, cost);
+    return im_segment_trace(fld, r, s, tb, t_max, *in, IM_NO_MISS_STEP * cell,
+                            IM_NO_MISS_MAX_STEPS, refine_iters + 8, IM_REFINE_TOL * cell, cost);
 }
 #endif
 
@@ -356,7 +356,9 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                         uint bit = 1u << (li & 31);
 #if IM_NO_MISS
                         int maybe = ((bm[li >> 5] | bm[2 * IM_MASK_WORDS + (li >> 5)]) & bit) != 0;
-                        if (!maybe) {
+                        if (seg.t >= tc_out) {
+                            /* a trace of F went past the whole cell: no crossing in it */
+                        } else if (!maybe) {
                             /* F is on one side of T all over the cell (its bound says so) */
                             int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
                             hit = im_enter_side(&fld, r, cd.t, side, &in, cell, t0,
@@ -365,8 +367,8 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                         } else {
                             /* alive or maybe: F itself, with Lipschitz-safe steps; the ray's
                              * side is F's own, proven at every cell it passed */
-                            hit = im_grid_trace(&fld, r, cd.t, tc_out, &in, &seg, cell, t0,
-                                                refine_iters, &gn, &cost);
+                            hit = im_grid_trace(&fld, r, cd.t, tc_out, tb_out, &in, &seg,
+                                                cell, t0, refine_iters, &gn, &cost);
                             if (hit >= 0.0f) break;
                         }
 #else
@@ -472,7 +474,7 @@ __kernel void im_render_segment(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float4 box_
         s.g = im_g_slope(&fld, r, t0, &grad, &s.slope);
         s.delta = 0.0625f * fmax(box_hi.x, fmax(box_hi.y, box_hi.z));
         ++cost;
-        hit = im_segment_trace(&fld, r, &s, t1, s.g > 0.0f, h_min, max_steps, iters,
+        hit = im_segment_trace(&fld, r, &s, t1, t1, s.g > 0.0f, h_min, max_steps, iters,
                                1e-3f * h_min, &cost);
     }
     IM_WRITE_PIXEL(fld, r, hit, cost);

@@ -105,6 +105,23 @@ inline float im_bin_exit(const im_field_t *fld, im_ray_t r, float t, int *bin)
     return im_clip_box(r, lo, lo + size, &t0, &t1) ? t1 : t;
 }
 
+/* Where F, with g = F - T and its slope at t and |g''| <= m2 on [t, t_seg], has its only root
+ * on [t, t_seg] by the second-order model, the end b of an interval [t, b] that holds it and on
+ * which F is monotone (|slope| > m2 (b - t), so F' keeps its sign): F's first root after t is
+ * in [t, b]. Else t. The model's upper bound |g| + u h + m2 h^2 / 2 (u < 0: heading to 0)
+ * reaches 0 by h_up; b is a little beyond for rounding. */
+inline float im_monotone_reach(float g, float slope, float m2, float t, float t_seg)
+{
+    float u = g > 0.0f ? slope : -slope;
+    if (!(u < 0.0f) || !(m2 < INFINITY))
+        return t;
+    float a = fabs(g), disc = u * u - 2.0f * m2 * a;
+    if (!(disc > 0.0f))
+        return t;
+    float h = 2.0f * a / (sqrt(disc) - u) * 1.001f + 1e-6f * fabs(t);
+    return (t + h <= t_seg && m2 * h < -u) ? t + h : t;
+}
+
 /* Where a segment trace stands: at t, g = F - T and its slope (NAN: not known), and the next
  * segment to try. A trace that ends without a crossing leaves it at its end, so a trace that
  * goes on from there (the no-miss mode's next cell) needs no new evaluation. */
@@ -113,24 +130,34 @@ typedef struct {
 } im_seg_state_t;
 
 /* The first crossing of F = T on [s->t, tb] starting on side `in` (1: F > T at s->t), or -1
- * with *s at tb. Each step is at most the longer of |F - T| / L (L the Lipschitz bound over the
+ * with *s at or past tb (the last step may go on up to t_max >= tb: F is proven on one side up
+ * to s->t, and so is whatever lies there). Each step is at most the longer of |F - T| / L (L the Lipschitz bound over the
  * segment ahead) and im_safe_step2's second-order safe step (F's slope at the point, the bound
  * on |F''|), so F cannot cross within it; where that is below h_min (a ray grazing the surface)
  * the ray steps h_min and looks at the side: only a pocket thinner than h_min can be missed. A
  * crossing is polished by regula falsi to `tol`. */
 inline float im_segment_trace(const im_field_t *fld, im_ray_t r, im_seg_state_t *s, float tb,
-                              int in, float h_min, int max_steps, int iters, float tol,
-                              int *cost)
+                              float t_max, int in, float h_min, int max_steps, int iters,
+                              float tol, int *cost)
 {
     float t = s->t, g = s->g, slope = s->slope, delta = s->delta;
     for (int k = 0; k < max_steps && t < tb; ++k) {
         int bin;
         float t_bin = im_bin_exit(fld, r, t, &bin);
-        float t_seg = fmin(fmin(t + delta, tb), fmax(t_bin, t + h_min));
+        float t_seg = fmin(fmin(t + delta, t_max), fmax(t_bin, t + h_min));
         float2 bound = im_segment_bounds(fld, bin, r, t, t_seg);
         ++*cost;
         float safe = bound.x > 0.0f ? fabs(g) / bound.x : INFINITY;
         safe = fmax(safe, im_safe_step2(g, slope, bound.y));
+        float b = im_monotone_reach(g, slope, bound.y, t, t_seg);
+        if (b > t + safe) {
+            /* F has exactly one root on [t, b], after t + safe: bracket it there */
+            float a = t + safe;
+            float gb = im_g(fld, r, b), ga = im_g(fld, r, a);
+            *cost += 2;
+            if ((ga > 0.0f) == in && (gb > 0.0f) != in)
+                return im_illinois(fld, r, a, b, ga, gb, iters, tol, cost);
+        }
         float step;
         if (safe >= t_seg - t) {
             step = t_seg - t;
@@ -139,7 +166,7 @@ inline float im_segment_trace(const im_field_t *fld, im_ray_t r, im_seg_state_t 
             step = fmax(safe, h_min);
             delta = fmax(2.0f * safe, h_min);
         }
-        float tn = fmin(t + step, tb);
+        float tn = fmin(t + step, t_max);
         float3 grad;
         float gn = im_g_slope(fld, r, tn, &grad, &slope);
         ++*cost;

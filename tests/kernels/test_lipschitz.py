@@ -152,3 +152,56 @@ def test_perlin_curvature_constants_bound_the_noise():
     assert worst_ab <= PERLIN_CURV_AB, worst_ab
     # measured 10.1 of 16.2 and 7.1 of 28.6: the mixed bound is the loose one
     assert worst_aa > PERLIN_CURV_AA / 3 and worst_ab > PERLIN_CURV_AB / 5, (worst_aa, worst_ab)
+
+
+MONO_SRC = r"""
+#include "im_entry.cl"
+__kernel void t_mono(__global const float4 *in, __global float4 *out)
+{
+    int k = get_global_id(0);
+    float4 a = in[k]; /* g, slope, m2, t_seg (t = 0) */
+    out[k] = (float4)(im_monotone_reach(a.x, a.y, a.z, 0.0f, a.w),
+                      im_safe_step2(a.x, a.y, a.z), 0.0f, 0.0f);
+}
+"""
+
+
+def test_monotone_reach_brackets_the_only_root(renderer):
+    """im_monotone_reach's [t, b]: every function with g, its slope at t and |g''| <= m2 has
+    crossed 0 by b (the model's upper bound is <= 0 there), F' keeps its sign on [t, b]
+    (m2 b < |slope|), and im_safe_step2's step stays short of any root; checked on random
+    admissible functions (g'' drawn in [-m2, m2]) by dense sampling: exactly one root in
+    [t, b], none before the safe step."""
+    rng = np.random.default_rng(5)
+    n = 2000
+    g = rng.choice([-1, 1], n) * 10 ** rng.uniform(-4, 0, n)
+    slope = -np.sign(g) * 10 ** rng.uniform(-1, 1, n)  # heading to 0
+    slope[: n // 10] *= -1  # some heading away: no bracket
+    m2 = 10 ** rng.uniform(-2, 3, n)
+    t_seg = 10 ** rng.uniform(-2, 1, n)
+    spec = KernelSpec.for_scene(_scene("soft", False, 0.0))
+    spec = replace(spec, method="segment")
+    prg = cl.Program(renderer.ctx, MONO_SRC).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
+    inp = np.stack([g, slope, m2, t_seg], axis=1).astype(np.float32)
+    out = np.empty((n, 4), np.float32)
+    ob = renderer.dev.out(out.nbytes)
+    cl.Kernel(prg, "t_mono")(renderer.queue, (n,), None, renderer.dev.buf(inp), ob)
+    cl.enqueue_copy(renderer.queue, out, ob)
+    g, slope, m2, t_seg = (inp[:, i].astype(np.float64) for i in range(4))
+    b, safe = out[:, 0].astype(np.float64), out[:, 1].astype(np.float64)
+    leaps = b > 0
+    assert leaps.sum() > n // 10 and (~leaps).sum() > n // 10
+    u = np.where(g > 0, slope, -slope)
+    assert np.all(u[leaps] < 0) and np.all(b[leaps] <= t_seg[leaps])
+    assert np.all(m2[leaps] * b[leaps] < -u[leaps])
+    assert np.all(np.abs(g) + u * b + m2 * b**2 / 2 <= 1e-6 * np.abs(g) + 1e-12, where=leaps)
+    for k in np.flatnonzero(leaps)[:200]:
+        h = np.linspace(0.0, b[k], 2001)
+        for _ in range(3):
+            # an admissible g: g'' piecewise constant in [-m2, m2]
+            g2 = rng.uniform(-m2[k], m2[k], h.size - 1)
+            d1 = slope[k] + np.concatenate([[0.0], np.cumsum(g2 * np.diff(h))])
+            val = g[k] + np.concatenate([[0.0], np.cumsum((d1[:-1] + d1[1:]) / 2 * np.diff(h))])
+            changes = np.flatnonzero(np.sign(val[1:]) != np.sign(val[:-1]))
+            assert changes.size == 1, (k, changes.size)
+            assert h[changes[0] + 1] >= min(safe[k], b[k]) * (1 - 1e-4), k
