@@ -233,26 +233,42 @@ inline float im_enter_side(const im_field_t *fld, im_ray_t r, float t, int side,
 }
 
 #if IM_NO_MISS
-/* The no-miss mode's test, one work-item per cell of the kept bricks: a cell that is not alive
- * but whose conservative bound on F admits a crossing (im_classify == 2) gets its "maybe" bit. */
+/* The no-miss mode's test, one work-item per 2x2x2 block of cells of the kept bricks: a cell
+ * that is not alive but whose conservative bound on F admits a crossing (im_classify == 2)
+ * gets its "maybe" bit. The block's own bound is tried first: where it already rules a
+ * crossing out, so do its cells' (each cell's box lies in the block's), and none is tested. */
 __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const int n,
                              const float cell, const int bin_bricks, const float nlo,
                              const float nhi, __global uint *masks)
 {
     int gid = get_global_id(0);
-    const int cells = IM_BRICK * IM_BRICK * IM_BRICK;
-    if (gid >= n * cells) return;
+    const int H = IM_BRICK / 2, blocks = H * H * H;
+    if (gid >= n * blocks) return;
     IM_FIELD_FILL(fld);
-    int k = gid / cells, li = gid % cells;
+    int k = gid / blocks, bi = gid % blocks;
     __global uint *m = masks + (size_t)k * IM_MASK_SETS * IM_MASK_WORDS;
-    if ((m[li >> 5] >> (li & 31)) & 1u) return; /* alive: the interpolant has its crossing */
+    int3 bl = 2 * (int3)(bi % H, (bi / H) % H, bi / (H * H));
+    int todo[8], count = 0;
+    for (int q = 0; q < 8; ++q) {
+        int3 lc = bl + (int3)(q & 1, (q >> 1) & 1, (q >> 2) & 1);
+        int li = (lc.z * IM_BRICK + lc.y) * IM_BRICK + lc.x;
+        if (!((m[li >> 5] >> (li & 31)) & 1u)) /* alive: the interpolant has its crossing */
+            todo[count++] = li;
+    }
+    if (count == 0) return;
     int4 b = bricks[k];
-    int3 lc = (int3)(li % IM_BRICK, (li / IM_BRICK) % IM_BRICK, li / (IM_BRICK * IM_BRICK));
-    float3 lo = convert_float3(b.xyz * IM_BRICK + lc) * cell;
     int3 bc = b.xyz / bin_bricks;
     int bin = (bc.z * bin_dims.y + bc.y) * bin_dims.x + bc.x;
-    if (im_classify(im_box_bounds(&fld, bin, lo, lo + cell), nlo, nhi, threshold) == 2)
-        atomic_or(&m[2 * IM_MASK_WORDS + (li >> 5)], 1u << (li & 31));
+    float3 blo = convert_float3(b.xyz * IM_BRICK + bl) * cell;
+    if (im_classify(im_box_bounds(&fld, bin, blo, blo + 2.0f * cell), nlo, nhi, threshold) != 2)
+        return;
+    for (int j = 0; j < count; ++j) {
+        int li = todo[j];
+        int3 lc = (int3)(li % IM_BRICK, (li / IM_BRICK) % IM_BRICK, li / (IM_BRICK * IM_BRICK));
+        float3 lo = convert_float3(b.xyz * IM_BRICK + lc) * cell;
+        if (im_classify(im_box_bounds(&fld, bin, lo, lo + cell), nlo, nhi, threshold) == 2)
+            atomic_or(&m[2 * IM_MASK_WORDS + (li >> 5)], 1u << (li & 31));
+    }
 }
 
 /* The no-miss mode in a cell its bound cannot rule out: the first crossing of F on [ta, tb] by
@@ -278,7 +294,8 @@ inline float im_grid_trace(const im_field_t *fld, im_ray_t r, float ta, float tb
         *in = side;
     }
     return im_segment_trace(fld, r, s, tb, t_max, *in, IM_NO_MISS_STEP * cell,
-                            IM_NO_MISS_MAX_STEPS, refine_iters + 8, IM_REFINE_TOL * cell, cost);
+                            IM_NO_MISS_MAX_STEPS, refine_iters + 8, IM_REFINE_TOL * cell, gn,
+                            cost);
 }
 #endif
 
@@ -467,6 +484,7 @@ __kernel void im_render_segment(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float4 box_
     IM_FIELD_FILL(fld);
     float t0 = t_near, t1 = t_far, hit = -1.0f;
     int cost = 0;
+    float4 gn = (float4)(0.0f); /* grad F at the hit, from its polish (w = 1) */
     if (im_clip_box(r, (float3)(0.0f), box_hi.xyz, &t0, &t1)) {
         float3 grad;
         im_seg_state_t s;
@@ -475,9 +493,10 @@ __kernel void im_render_segment(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float4 box_
         s.delta = 0.0625f * fmax(box_hi.x, fmax(box_hi.y, box_hi.z));
         ++cost;
         hit = im_segment_trace(&fld, r, &s, t1, t1, s.g > 0.0f, h_min, max_steps, iters,
-                               1e-3f * h_min, &cost);
+                               1e-3f * h_min, &gn, &cost);
     }
-    IM_WRITE_PIXEL(fld, r, hit, cost);
+    IM_WRITE_PIXEL_N(fld, r, hit, cost,
+                     gn.w > 0.0f ? im_normal_of(gn.xyz, r.d) : im_normal(&fld, p_, r.d));
 }
 
 #endif

@@ -135,10 +135,10 @@ typedef struct {
  * segment ahead) and im_safe_step2's second-order safe step (F's slope at the point, the bound
  * on |F''|), so F cannot cross within it; where that is below h_min (a ray grazing the surface)
  * the ray steps h_min and looks at the side: only a pocket thinner than h_min can be missed. A
- * crossing is polished by regula falsi to `tol`. */
+ * crossing is polished by im_bracket_newton to `tol` (*gn: the normal there). */
 inline float im_segment_trace(const im_field_t *fld, im_ray_t r, im_seg_state_t *s, float tb,
                               float t_max, int in, float h_min, int max_steps, int iters,
-                              float tol, int *cost)
+                              float tol, float4 *gn, int *cost)
 {
     float t = s->t, g = s->g, slope = s->slope, delta = s->delta;
     for (int k = 0; k < max_steps && t < tb; ++k) {
@@ -156,7 +156,7 @@ inline float im_segment_trace(const im_field_t *fld, im_ray_t r, im_seg_state_t 
             float gb = im_g(fld, r, b), ga = im_g(fld, r, a);
             *cost += 2;
             if ((ga > 0.0f) == in && (gb > 0.0f) != in)
-                return im_illinois(fld, r, a, b, ga, gb, iters, tol, cost);
+                return im_bracket_newton(fld, r, a, b, ga, gb, iters, tol, gn, cost);
         }
         float step;
         if (safe >= t_seg - t) {
@@ -168,12 +168,12 @@ inline float im_segment_trace(const im_field_t *fld, im_ray_t r, im_seg_state_t 
         }
         float tn = fmin(t + step, t_max);
         float3 grad;
-        float gn = im_g_slope(fld, r, tn, &grad, &slope);
+        float gt = im_g_slope(fld, r, tn, &grad, &slope);
         ++*cost;
-        if ((gn > 0.0f) != in)
-            return im_illinois(fld, r, t, tn, g, gn, iters, tol, cost);
+        if ((gt > 0.0f) != in)
+            return im_bracket_newton(fld, r, t, tn, g, gt, iters, tol, gn, cost);
         t = tn;
-        g = gn;
+        g = gt;
     }
     /* max_steps spent short of tb: the state is not at tb, so nothing may go on from it */
     s->t = t < tb ? -INFINITY : t;

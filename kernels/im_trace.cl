@@ -60,6 +60,41 @@ inline float im_g_slope(const im_field_t *fld, im_ray_t r, float t, float3 *grad
     return f - fld->threshold;
 }
 
+/* Safeguarded Newton on g inside [a, b] where ga and gb differ in sign: from the secant point,
+ * Newton steps on the analytic slope, the bracket kept; a step that would leave the bracket, or
+ * follows one that did not halve it, is a bisection. Stops when a Newton step is below tol / 2
+ * (the point after it is returned: its error is of the order of that step squared) or the
+ * bracket is shorter than tol. *gn becomes (grad F, 1) at the last point evaluated, within
+ * about tol of the root: the hit's normal. Used where [a, b] is known to hold F's only root
+ * there, so it converges quadratically where regula falsi is superlinear. */
+inline float im_bracket_newton(const im_field_t *fld, im_ray_t r, float a, float b, float ga,
+                               float gb, int iters, float tol, float4 *gn, int *cost)
+{
+    float denom = gb - ga;
+    float x = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);
+    if (!(x > a && x < b)) x = 0.5f * (a + b);
+    int b_side = gb > 0.0f;
+    int bisect = 0;
+    for (int k = 0; k < iters; ++k) {
+        float width = b - a;
+        float3 grad;
+        float sx;
+        float gx = im_g_slope(fld, r, x, &grad, &sx);
+        ++*cost;
+        *gn = (float4)(grad, 1.0f);
+        if ((gx > 0.0f) == b_side) b = x; else a = x;
+        float xn = x - gx / sx;
+        int newton = !bisect && xn > a && xn < b; /* also guards a zero slope and NaN */
+        if (newton && fabs(xn - x) <= 0.5f * tol)
+            return xn;
+        if (b - a <= tol)
+            return newton ? xn : 0.5f * (a + b);
+        x = newton ? xn : 0.5f * (a + b);
+        bisect = b - a > 0.5f * width;
+    }
+    return x;
+}
+
 /* Newton on g from t (g = gt, slope st there), where the crossing lies towards `dir` and the ray
  * is on side `before` until it: at most two steps, each landing within `reach` of t on that side,
  * then the root confirmed by a sign change of g across [x - tol/2, x + tol/2] from `before` to

@@ -423,7 +423,7 @@ class Preparation:
                 dev.launch(
                     built,
                     "im_maybe_cells",
-                    (k * BRICK**3,),
+                    (k * (BRICK // 2) ** 3,),
                     *fargs,
                     b4_dev,
                     np.int32(k),
