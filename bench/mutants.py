@@ -187,6 +187,15 @@ MUTANTS: list[Mutant] = [
         "bracket before F's root, so the trace takes a later root or none",
     ),
     Mutant(
+        name="graze-at-interpolant",
+        file="kernels/im_entry.cl",
+        original="    if ((g0 > 0.0f) == before) {\n",
+        replacement="    if ((g0 > 0.0f) == before) {\n        return -1.0f;\n",
+        tests=("tests/render/test_engine.py::test_each_falloff_and_noise",),
+        why="im_grid_graze: F probed only at the interpolant's closest approach, which can be "
+        "a good part of a cell from F's own on a smooth silhouette: grazing hits are lost",
+    ),
+    Mutant(
         name="newton-unconfirmed",
         file="kernels/im_trace.cl",
         original="    if ((ga > 0.0f) != before || (gb > 0.0f) == before)\n        return -1.0f;\n",

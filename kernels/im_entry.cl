@@ -307,17 +307,41 @@ inline float im_range8(const float c[8])
     return hi - lo;
 }
 
-/* A grazing ray's closest approach at tp: a crossing when the true F there is on the other side
- * of T and the search around tp brackets F's root, else -1 (`before` follows the interpolant,
- * which may be on the wrong side after a spurious crossing: then F brackets nothing). One field
- * evaluation when F stays on the ray's side. */
+/* A grazing ray's closest approach at tp: a crossing when the true F, there or at its own
+ * closest approach nearby, is on the other side of T and the search around that point brackets
+ * F's root, else -1 (`before` follows the interpolant, which may be on the wrong side after a
+ * spurious crossing: then F brackets nothing). F's extremum along the ray differs from the
+ * interpolant's by up to the interpolation error over F'' (a good part of a cell on a smooth
+ * silhouette), so from F's slope at tp and a cell/16 further uphill, a secant of the slope finds
+ * where it vanishes, within a cell of tp. Two gradient evaluations and one of F when F stays on
+ * the ray's side. */
 inline float im_grid_graze(const im_field_t *fld, im_ray_t r, float tp, int before, float cell,
                            float t_min, int refine_iters, float4 *gn, int *cost)
 {
+    float3 grad;
+    float s0, s1;
+    float g0 = im_g_slope(fld, r, tp, &grad, &s0);
     ++*cost;
-    if ((im_g(fld, r, tp) > 0.0f) == before)
-        return -1.0f;
-    return im_refine_true(fld, r, tp, before, IM_SEARCH_STEP * cell, t_min,
+    float tx = tp;
+    if ((g0 > 0.0f) == before) {
+        /* towards T: uphill from outside (before = 0), downhill from inside */
+        float dir = (s0 > 0.0f) != before ? 1.0f : -1.0f;
+        float t1 = fmax(tp + dir * 0.0625f * cell, t_min);
+        float g1 = im_g_slope(fld, r, t1, &grad, &s1);
+        ++*cost;
+        if ((g1 > 0.0f) != before) {
+            tx = t1;
+        } else {
+            float te = tp - s0 * (t1 - tp) / (s1 - s0);
+            if (!(fabs(te - tp) <= cell) || te < t_min)
+                return -1.0f; /* also a slope that does not turn (NaN) */
+            ++*cost;
+            if ((im_g(fld, r, te) > 0.0f) == before)
+                return -1.0f;
+            tx = te;
+        }
+    }
+    return im_refine_true(fld, r, tx, before, IM_SEARCH_STEP * cell, t_min,
                           max(refine_iters, 1), IM_REFINE_TOL * cell, gn, cost);
 }
 

@@ -105,10 +105,10 @@ def _falloff_reference(falloff: str, noise: bool):
 @pytest.mark.parametrize("method", list(METHODS))
 def test_each_falloff_and_noise(renderer, falloff, noise, method):
     c = _falloff_errors(renderer, falloff, noise, METHODS[method])
-    # The default grid misses two grazing rays of soft + noise, whose chords through F > T
-    # (0.005 and 0.008 long, F - T < 6e-5) are shorter than a cell (0.011): a sub-cell feature,
-    # what the no-miss mode is for. Every other method and case measures 0.
-    assert c.gross <= (2 if method == "grid" else 0), c
+    # Every method and case measures 0 (the default grid missed two grazing rays of soft +
+    # noise, chords of 0.005 and 0.008 through F > T, until its graze probe looked for F's own
+    # closest approach instead of the interpolant's).
+    assert c.gross == 0, c
     assert c.depth_p99 < DEPTH_P99, c
     assert c.depth_max < DEPTH_MAX, c
     assert c.normal_p99_deg is not None and c.normal_p99_deg < NORMAL_P99, c
@@ -119,8 +119,9 @@ def test_each_falloff_and_noise(renderer, falloff, noise, method):
     [
         # without the true-field polish the interpolant's root is off by 4.5e-5 .. 3.2e-4
         ({"method": "grid", "refine_iters": 0}, "depth_p99"),
-        # 8 cells along the box: every case loses pixels (measured 1 .. 42 gross)
-        ({"method": "grid", "grid": {"resolution": 8}}, "gross"),
+        # 4 cells along the box: every case loses pixels (measured 10 .. 89 gross; at 8 cells
+        # soft and wyvill without noise and blinn with it keep every pixel)
+        ({"method": "grid", "grid": {"resolution": 4}}, "gross"),
         # 16 march steps across the box step over rims (measured 2 .. 26 gross)
         ({"method": "march", "march": {"steps": 16}}, "gross"),
     ],
