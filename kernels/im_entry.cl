@@ -155,18 +155,50 @@ __kernel void im_classify_bricks(IM_FIELD_ARGS, __global const int4 *bricks, con
 
 #if IM_METHOD == IM_METHOD_GRID
 
-/* Corner values F - T of each kept brick, (IM_BRICK+1)^3 per brick, x fastest. */
+/* Corner values F - T of each kept brick, (IM_BRICK+1)^3 per brick, x fastest: one work-item per
+ * row of IM_BRICK+1 corners along x, over the brick's bin. A vertex's y and z offsets are shared
+ * by the row, so one test drops a vertex whose support misses the row (most of a bin's, for
+ * small radii) before any corner is looked at; the row's densities are summed in registers,
+ * then the noise factor. */
 __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const int n,
-                              const float cell, __global float *corners)
+                              const float cell, const int bin_bricks, __global float *corners)
 {
-    int gid = get_global_id(0);
-    if (gid >= n * IM_BRICK_CORNERS) return;
-    IM_FIELD_FILL(fld);
-    int slot = gid / IM_BRICK_CORNERS, c = gid % IM_BRICK_CORNERS;
     const int E = IM_BRICK + 1;
-    int3 lc = (int3)(c % E, (c / E) % E, c / (E * E));
-    float3 p = convert_float3(bricks[slot].xyz * IM_BRICK + lc) * cell;
-    corners[gid] = im_field(&fld, p) - threshold;
+    int gid = get_global_id(0);
+    if (gid >= n * E * E) return;
+    IM_FIELD_FILL(fld);
+    int slot = gid / (E * E), row = gid % (E * E);
+    int3 b = bricks[slot].xyz;
+    int3 base = b * IM_BRICK + (int3)(0, row % E, row / E);
+    float3 p0 = convert_float3(base) * cell;
+    /* the brick's bin: it lists every vertex whose support reaches the brick, faces included */
+    int3 bc = b / bin_bricks;
+    int bin = (bc.z * bin_dims.y + bc.y) * bin_dims.x + bc.x;
+    float d[IM_BRICK + 1];
+    for (int i = 0; i < E; ++i) d[i] = 0.0f;
+    int end = fld.bin_start[bin + 1];
+    for (int j = fld.bin_start[bin]; j < end; ++j) {
+        float4 v = fld.vtx[j];
+        float2 sq = fld.vsq[j];
+        float ey = p0.y - v.y, ez = p0.z - v.z;
+        float qyz = (ey * ey + ez * ez) * v.w;
+        if (qyz >= sq.y) continue;
+        for (int i = 0; i < E; ++i) {
+            float ex = convert_float(base.x + i) * cell - v.x;
+            float q = qyz + ex * ex * v.w;
+            if (q < sq.y) d[i] += sq.x * im_k(q, fld.sharpness);
+        }
+    }
+    __global float *out = corners + (size_t)slot * IM_BRICK_CORNERS + row * E;
+    for (int i = 0; i < E; ++i) {
+        float f = d[i];
+#if IM_NOISE
+        if (f != 0.0f)
+            f *= 1.0f + fld.noise_amp * im_fbm(&fld, (float3)(convert_float(base.x + i) * cell,
+                                                              p0.y, p0.z));
+#endif
+        out[i] = f - threshold;
+    }
 }
 
 /* Per kept brick k: alive[k] = 1 when its corners are not all of one sign, else the side of T

@@ -403,11 +403,12 @@ class Preparation:
             dev.launch(
                 built,
                 "im_eval_corners",
-                (k * ncorn,),
+                (k * (BRICK + 1) ** 2,),
                 *fargs,
                 b4_dev,
                 np.int32(k),
                 np.float32(lat.cell),
+                np.int32(bins.bin_bricks),
                 corners_dev,
             )
             alive_dev = dev.out(k)
