@@ -30,6 +30,8 @@ from .spec import BRICK, MASK_WORDS, SLOT_INSIDE, SLOT_OUTSIDE, KernelSpec
 
 #: cells along the longest axis of the coarse lattice that tightens the surface bound
 TIGHTEN_RESOLUTION = 24
+#: The octree front starts at the finest level with at most this many boxes.
+OCTREE_START_BOXES = 4096
 #: at most this many tightening passes (each one classify launch of 24^3 boxes)
 TIGHTEN_PASSES = 2
 
@@ -198,7 +200,9 @@ class Preparation:
     def _tighten(self, prep: P.FieldPrep) -> P.FieldPrep:
         """Shrinks the bound to the coarse boxes whose conservative bound on F reaches T."""
         lat = P.make_lattice(prep.box_hi, TIGHTEN_RESOLUTION, 1)
-        bins = P.build_bins(prep, lat)
+        # bins of 4 boxes a side: the same bounds (a vertex that cannot reach a box adds
+        # nothing to it) from a quarter of the finest binning's entries, built on the host
+        bins = P.build_bins(prep, lat, k=4)
         fargs = field_args(self.dev, self.scene, self.spec, prep, bins)
         nb = lat.bricks
         zz, yy, xx = np.meshgrid(*(np.arange(n) for n in nb[::-1]), indexing="ij")
@@ -281,7 +285,15 @@ class Preparation:
         whole. Complete: a box holding any point of the surface always passes the test."""
         nb = np.asarray(lat.bricks, dtype=np.int64)
         top = max(int(math.ceil(math.log2(max(int(nb.max()), 1)))), 0)
-        frontier = np.zeros((1, 3), dtype=np.int64)
+        # Start at the finest level with at most OCTREE_START_BOXES boxes, all of them in the
+        # frontier: the levels above would each cost a binning of every vertex on the host
+        # (0.05-0.2 s for 100k vertices) to spare the device a few thousand box bounds.
+        while top > 0 and int(np.prod(-(-nb // (1 << (top - 1))))) <= OCTREE_START_BOXES:
+            top -= 1
+        span0 = 1 << top
+        cnt = -(-nb // span0)
+        zz, yy, xx = np.meshgrid(*(np.arange(c) for c in cnt[::-1]), indexing="ij")
+        frontier = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1).astype(np.int64)
         visited = 0
         levels = 0
         kept = np.zeros((0, 3), dtype=np.int64)

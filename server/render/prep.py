@@ -301,29 +301,38 @@ def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None) -> Bins:
     dims, size, lo, hi, counts = layout(k)
     entries = int(counts.sum())
     nbins = int(np.prod(dims))
-    # Enumerate (bin, vertex) pairs: vertex i covers the box lo[i]..hi[i] of bins.
-    vid = np.repeat(np.arange(n), counts)
-    ext = np.maximum(hi - lo + 1, 0)[vid]
+    # Enumerate (bin, vertex) pairs: vertex i covers the box lo[i]..hi[i] of bins. In int32
+    # (entries and bins are far below 2^31 by the budgets above), which numpy divides faster.
+    i32 = np.int32
+    vid = np.repeat(np.arange(n, dtype=i32), counts)
+    ext = np.maximum(hi - lo + 1, 0).astype(i32)
     # position of each pair inside its vertex's box, unravelled x-fastest
-    first = np.repeat(np.cumsum(counts) - counts, counts)
-    local = np.arange(entries) - first
-    ox = local % ext[:, 0]
-    oy = (local // ext[:, 0]) % ext[:, 1]
-    oz = local // (ext[:, 0] * ext[:, 1])
-    bx, by, bz = lo[vid, 0] + ox, lo[vid, 1] + oy, lo[vid, 2] + oz
-    bin_id = (bz * dims[1] + by) * dims[0] + bx
-    order = np.lexsort((vid, bin_id))
+    first = np.repeat((np.cumsum(counts) - counts).astype(i32), counts)
+    local = np.arange(entries, dtype=i32) - first
+    ex, ey = ext[vid, 0], ext[vid, 1]
+    row = local // ex
+    lo32 = lo.astype(i32)
+    bx = lo32[vid, 0] + (local - row * ex)
+    by = lo32[vid, 1] + row % ey
+    bz = lo32[vid, 2] + row // ey
+    bin_id = (bz * i32(dims[1]) + by) * i32(dims[0]) + bx
+    # vid is non-decreasing here, so a stable sort on the bin keeps each bin's list in vertex
+    # order (what a lexsort on (vid, bin_id) gives, at a fraction of its cost)
+    order = np.argsort(bin_id, kind="stable")
     bin_id, vid = bin_id[order], vid[order]
     start = np.zeros(nbins + 1, dtype=np.int64)
-    np.add.at(start, bin_id + 1, 1)
-    start = np.cumsum(start).astype(np.int32)
-    vtx = np.empty((entries, 4), dtype=np.float32)
-    vtx[:, :3] = prep.pos[vid]
-    vtx[:, 3] = prep.inv_r2[vid]
-    vsq = np.empty((entries, 2), dtype=np.float32)
-    vsq[:, 0] = prep.strength[vid]
+    start[1:] = np.cumsum(np.bincount(bin_id, minlength=nbins))
+    start = start.astype(np.int32)
+    # per vertex in float32 first, then gathered: half the bytes moved per entry
+    per_vtx = np.empty((n, 4), dtype=np.float32)
+    per_vtx[:, :3] = prep.pos
+    per_vtx[:, 3] = prep.inv_r2
+    per_vsq = np.empty((n, 2), dtype=np.float32)
+    per_vsq[:, 0] = prep.strength
     # float32 of a huge q_cut would overflow to inf: fine, it only means "no cut".
-    vsq[:, 1] = np.minimum(prep.q_cut[vid], 3.0e38)
+    per_vsq[:, 1] = np.minimum(prep.q_cut, 3.0e38)
+    vtx = per_vtx[vid]
+    vsq = per_vsq[vid]
     return Bins(
         start=start,
         vtx=vtx,
