@@ -196,6 +196,15 @@ MUTANTS: list[Mutant] = [
         "a good part of a cell from F's own on a smooth silhouette: grazing hits are lost",
     ),
     Mutant(
+        name="coarse-skips-stored",
+        file="kernels/im_entry.cl",
+        original="if (to_out > od.t && occ < 2) {",
+        replacement="if (to_out > od.t && occ < 2 + (od.cell.x & 1)) {",
+        tests=("tests/render/test_engine.py", "tests/render/test_first_hit.py"),
+        why="im_render_grid: every other column of coarse cells crossed in one step, stored "
+        "bricks and all, loses the surface in them",
+    ),
+    Mutant(
         name="newton-unconfirmed",
         file="kernels/im_trace.cl",
         original="    if ((ga > 0.0f) != before || (gb > 0.0f) == before)\n        return -1.0f;\n",

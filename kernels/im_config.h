@@ -79,6 +79,14 @@
 #error "IM_BRICK must be in [2, 16]"
 #endif
 #define IM_BRICK_CORNERS ((IM_BRICK + 1) * (IM_BRICK + 1) * (IM_BRICK + 1))
+/* Bricks along each edge of a coarse cell: the grid method's occupancy level above the bricks
+ * (NanoVDB's HDDA idea), so a ray crosses empty or deep-inside space a coarse cell a step. */
+#ifndef IM_COARSE
+#define IM_COARSE 4
+#endif
+#if IM_COARSE < 1 || IM_COARSE > 64
+#error "IM_COARSE must be in [1, 64]"
+#endif
 /* 32-bit words of a brick's alive-cell mask (one bit per cell, x fastest); the sign mask of the
  * same size follows it. */
 #define IM_MASK_WORDS ((IM_BRICK * IM_BRICK * IM_BRICK + 31) / 32)

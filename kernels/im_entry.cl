@@ -387,7 +387,8 @@ inline float im_grid_graze(const im_field_t *fld, im_ray_t r, float tp, int befo
  * is a crossing on the face; inside an alive cell the interpolant's exact first root is found.
  * Cells split each brick's [t_in, t_out] with no gap: the last cell ends where the brick does. */
 __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, const int4 bdims,
-                             __global const int *brick_table, __global const float *corners,
+                             __global const int *brick_table, const int4 odims,
+                             __global const uchar *coarse, __global const float *corners,
                              __global const uint *masks, const int bisect_iters,
                              const int refine_iters, const float z_background, IM_OUT_ARGS)
 {
@@ -399,16 +400,27 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
     int cost = 0;
     float4 gn = (float4)(0.0f); /* grad F at the hit, when its refinement had it (w = 1) */
     if (im_clip_box(r, (float3)(0.0f), convert_float3(bdims.xyz) * bsize, &t0, &t1)) {
-        im_dda_t bd;
-        int3 blo = (int3)(0), bhi = bdims.xyz - 1;
-        im_dda_init(&bd, r, t0, bsize, blo, bhi);
+        im_dda_t od, bd;
+        int3 olo = (int3)(0), ohi = odims.xyz - 1;
+        im_dda_init(&od, r, t0, bsize * IM_COARSE, olo, ohi);
         int in = -1;
 #if IM_NO_MISS
         im_seg_state_t seg; /* the segment trace of the last traced cell */
         seg.t = -INFINITY;
 #endif
-        for (int guard = bdims.x + bdims.y + bdims.z + 3; guard > 0; --guard) {
-            float tb_out = fmin(im_dda_exit(&bd), t1);
+        for (int oguard = odims.x + odims.y + odims.z + 3; oguard > 0; --oguard) {
+          float to_out = fmin(im_dda_exit(&od), t1);
+          uchar occ = coarse[(od.cell.z * odims.y + od.cell.y) * odims.x + od.cell.x];
+          if (to_out > od.t && occ < 2) {
+            /* a coarse cell of bricks all on one side (0: outside, 1: inside) */
+            hit = im_enter_side(&fld, r, od.t, occ == 1, &in, cell, t0, refine_iters, &gn,
+                                &cost);
+          } else if (to_out > od.t) {
+            int3 blo = od.cell * IM_COARSE, bhi = min(blo + IM_COARSE, bdims.xyz) - 1;
+            im_dda_init(&bd, r, od.t, bsize, blo, bhi);
+            for (int guard = 3 * IM_COARSE + 3; guard > 0; --guard) {
+            int blast = im_dda_exit(&bd) >= to_out || im_dda_last(&bd, blo, bhi);
+            float tb_out = blast ? to_out : im_dda_exit(&bd);
             int slot = brick_table[(bd.cell.z * bdims.y + bd.cell.y) * bdims.x + bd.cell.x];
             if (tb_out > bd.t && slot < 0) {
                 /* a brick without a stored corner is all on one side */
@@ -492,7 +504,11 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                     im_dda_step(&cd, clo, chi);
                 }
             }
-            if (hit >= 0.0f || tb_out >= t1 || !im_dda_step(&bd, blo, bhi)) break;
+            if (hit >= 0.0f || blast) break;
+            im_dda_step(&bd, blo, bhi);
+            }
+          }
+          if (hit >= 0.0f || to_out >= t1 || !im_dda_step(&od, olo, ohi)) break;
         }
     }
     IM_WRITE_PIXEL_N(fld, r, hit, cost,

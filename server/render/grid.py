@@ -26,7 +26,7 @@ from .lattice import world_lattice
 from .noise import PERLIN_CURV_AA, PERLIN_CURV_AB, PERLIN_SLOPE_BOUND
 from .program import BuiltProgram
 from .scene import Scene
-from .spec import BRICK, MASK_WORDS, SLOT_INSIDE, SLOT_OUTSIDE, KernelSpec
+from .spec import BRICK, COARSE, MASK_WORDS, SLOT_INSIDE, SLOT_OUTSIDE, KernelSpec
 
 #: cells along the longest axis of the coarse lattice that tightens the surface bound
 TIGHTEN_RESOLUTION = 24
@@ -43,12 +43,30 @@ class GridState:
     lattice: P.Lattice
     bins: P.Bins
     table: np.ndarray  # (nbz, nby, nbx) int32 slot, or SLOT_OUTSIDE / SLOT_INSIDE
+    coarse: np.ndarray  # (noz, noy, nox) uint8 coarse_occupancy(table)
     kept: np.ndarray  # (K,3) bricks whose corners were evaluated
     alive: np.ndarray  # (K,) bool
     visited: int  # boxes (octree) or bricks (vertex front) classified
     waves: int  # octree levels or breadth-first waves
     corners_dev: cl.Buffer | None
     masks_dev: cl.Buffer | None  # per kept brick: alive-, inside- (and maybe-) cell bits
+
+
+def coarse_occupancy(table: np.ndarray) -> np.ndarray:
+    """The occupancy level above the bricks: per cell of COARSE^3 bricks (the last ones cut by
+    the grid's edge), 0 when all its bricks are SLOT_OUTSIDE, 1 when all are SLOT_INSIDE, 2
+    otherwise (a stored brick, or both sides: a crossing on a brick face). The render crosses a
+    0 or 1 cell in one step."""
+    nb = np.asarray(table.shape)
+    no = -(-nb // COARSE)
+    out_pad = np.full(no * COARSE, SLOT_OUTSIDE, dtype=np.int32)
+    in_pad = np.full(no * COARSE, SLOT_INSIDE, dtype=np.int32)
+    out_pad[: nb[0], : nb[1], : nb[2]] = table
+    in_pad[: nb[0], : nb[1], : nb[2]] = table
+    blocks = (no[0], COARSE, no[1], COARSE, no[2], COARSE)
+    all_out = (out_pad.reshape(blocks) == SLOT_OUTSIDE).all(axis=(1, 3, 5))
+    all_in = (in_pad.reshape(blocks) == SLOT_INSIDE).all(axis=(1, 3, 5))
+    return np.where(all_out, 0, np.where(all_in, 1, 2)).astype(np.uint8)
 
 
 @dataclass
@@ -451,10 +469,12 @@ class Preparation:
             ids = (kept[:, 2] * nb[1] + kept[:, 1]) * nb[0] + kept[:, 0]
             table[ids[alive8 == 2]] = SLOT_INSIDE
             table[ids[stored]] = np.nonzero(stored)[0].astype(np.int32)
+        table = table.reshape(nb[2], nb[1], nb[0])
         return GridState(
             lattice=lat,
             bins=bins,
-            table=table.reshape(nb[2], nb[1], nb[0]),
+            table=table,
+            coarse=coarse_occupancy(table),
             kept=kept,
             alive=alive,
             visited=n_visited,

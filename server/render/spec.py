@@ -26,6 +26,8 @@ METHOD_IDS = {"grid": 0, "march": 1, "segment": 2}
 
 #: Cells along each edge of a brick (IM_BRICK), and the words of its alive-cell mask.
 BRICK = 8
+#: Bricks along each edge of a coarse cell (IM_COARSE): the occupancy level above the bricks.
+COARSE = 4
 MASK_WORDS = (BRICK**3 + 31) // 32
 #: Brick table entries of bricks without stored corners: the side of T the whole brick is on
 #: (IM_SLOT_OUTSIDE / IM_SLOT_INSIDE of im_config.h).
@@ -81,6 +83,7 @@ class KernelSpec:
             f"-DIM_WANT_T={int(self.distance)}",
             f"-DIM_WANT_COST={int(self.cost)}",
             f"-DIM_BRICK={BRICK}",
+            f"-DIM_COARSE={COARSE}",
         ]
 
     def key(self) -> str:

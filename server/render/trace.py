@@ -82,12 +82,15 @@ def _method_args(dev: Device, scene: Scene, spec: KernelSpec, ready: Prepared) -
     if spec.method == "grid":
         grid = ready.grid
         assert grid is not None
+        occ = grid.coarse
         corners = grid.corners_dev if grid.corners_dev is not None else dev.out(4)
         masks = grid.masks_dev if grid.masks_dev is not None else dev.out(4)
         return "im_render_grid", [
             np.float32(lat.cell),
             i4(lat.bricks),
             dev.buf(grid.table.ravel()),
+            i4(occ.shape[::-1]),
+            dev.buf(occ.ravel()),
             corners,
             masks,
             np.int32(rs.bisect_iters),

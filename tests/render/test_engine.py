@@ -404,3 +404,40 @@ def test_front_keeps_every_brick_the_dense_grid_finds_alive(renderer, front):
     assert missing == 0
     # and it evaluated fewer corners than the dense grid
     assert grid.kept.shape[0] < np.prod(lat.bricks)
+
+
+def test_coarse_occupancy_matches_its_bricks():
+    """Each coarse cell is 0 when all of its bricks (cut at the grid's edge) are outside, 1
+    when all are inside, else 2; checked against a brute-force reading of random tables."""
+    from isomarch.server.render.grid import coarse_occupancy
+    from isomarch.server.render.spec import COARSE, SLOT_INSIDE, SLOT_OUTSIDE
+
+    rng = np.random.default_rng(3)
+    for shape in [(5, 9, 13), (8, 8, 8), (1, 2, 3)]:
+        # mostly uniform blocks, a few stored slots
+        table = np.where(rng.random(shape) < 0.5, SLOT_OUTSIDE, SLOT_INSIDE).astype(np.int32)
+        table[rng.random(shape) < 0.05] = 7
+        table[: shape[0] // 2] = SLOT_OUTSIDE
+        occ = coarse_occupancy(table)
+        assert occ.shape == tuple(-(-n // COARSE) for n in shape)
+        for idx in np.ndindex(*occ.shape):
+            blk = table[tuple(slice(i * COARSE, (i + 1) * COARSE) for i in idx)]
+            want = 0 if (blk == SLOT_OUTSIDE).all() else 1 if (blk == SLOT_INSIDE).all() else 2
+            assert occ[idx] == want, (shape, idx)
+
+
+def test_camera_deep_inside_a_coarse_inside_cell(renderer):
+    """A camera deep inside a large ball starts in coarse cells whose bricks are all inside:
+    it must still see the inside of the surface (the side it carries is 'inside' from the
+    start), at the reference's depth."""
+    doc = one_sphere(w=32, h=24)
+    doc["mesh"]["radius"] = 4.0
+    doc["camera"].update(position=[0.1, 0.0, 0.2], look_at=[0.1, 0.0, -1.0])
+    doc["render"] = {"grid": {"resolution": 320}}
+    scene = make(doc)
+    _, grid = renderer.prepare_grid(scene)
+    assert (grid.coarse == 1).any() and (grid.coarse == 2).any()
+    f = renderer.render(scene)
+    assert f.channels["A"].min() == 1.0
+    ref = render_reference(scene)
+    np.testing.assert_allclose(f.channels["Z"], ref.depth, atol=1e-4)
