@@ -469,12 +469,12 @@ class Preparation:
             ids = (kept[:, 2] * nb[1] + kept[:, 1]) * nb[0] + kept[:, 0]
             table[ids[alive8 == 2]] = SLOT_INSIDE
             table[ids[stored]] = np.nonzero(stored)[0].astype(np.int32)
-        table = table.reshape(nb[2], nb[1], nb[0])
+        table3 = table.reshape(nb[2], nb[1], nb[0])
         return GridState(
             lattice=lat,
             bins=bins,
-            table=table,
-            coarse=coarse_occupancy(table),
+            table=table3,
+            coarse=coarse_occupancy(table3),
             kept=kept,
             alive=alive,
             visited=n_visited,
