@@ -198,11 +198,11 @@ MUTANTS: list[Mutant] = [
     Mutant(
         name="coarse-skips-stored",
         file="kernels/im_entry.cl",
-        original="if (to_out > od.t && occ < 2) {",
-        replacement="if (to_out > od.t && occ < 2 + (od.cell.x & 1)) {",
+        original="if (to_out > od.t && occ == 2) {",
+        replacement="if (to_out > od.t && occ == 2 && (od.cell.x & 1) == 0) {",
         tests=("tests/render/test_engine.py", "tests/render/test_first_hit.py"),
-        why="im_render_grid: every other column of coarse cells crossed in one step, stored "
-        "bricks and all, loses the surface in them",
+        why="im_render_grid: every other column of mixed coarse cells crossed without walking "
+        "its bricks loses the surface in them",
     ),
     Mutant(
         name="newton-unconfirmed",

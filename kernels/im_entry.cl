@@ -408,17 +408,32 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
         im_seg_state_t seg; /* the segment trace of the last traced cell */
         seg.t = -INFINITY;
 #endif
-        for (int oguard = odims.x + odims.y + odims.z + 3; oguard > 0; --oguard) {
-          float to_out = fmin(im_dda_exit(&od), t1);
-          uchar occ = coarse[(od.cell.z * odims.y + od.cell.y) * odims.x + od.cell.x];
-          if (to_out > od.t && occ < 2) {
-            /* a coarse cell of bricks all on one side (0: outside, 1: inside) */
-            hit = im_enter_side(&fld, r, od.t, occ == 1, &in, cell, t0, refine_iters, &gn,
-                                &cost);
-          } else if (to_out > od.t) {
-            int3 blo = od.cell * IM_COARSE, bhi = min(blo + IM_COARSE, bdims.xyz) - 1;
-            im_dda_init(&bd, r, od.t, bsize, blo, bhi);
-            for (int guard = 3 * IM_COARSE + 3; guard > 0; --guard) {
+        /* One loop walks both levels: a coarse step, or a brick step inside the mixed coarse
+         * cell [od.t, to_out] (`bricks`), whose last brick ends where the coarse cell does. */
+        int bricks = 0;
+        float to_out = t0;
+        int3 blo = (int3)(0), bhi = (int3)(0);
+        /* at most this many coarse cells, each of at most 3 IM_COARSE + 3 bricks */
+        int guard = (odims.x + odims.y + odims.z + 3) * (3 * IM_COARSE + 4);
+        for (; guard > 0; --guard) {
+            if (!bricks) {
+                to_out = fmin(im_dda_exit(&od), t1);
+                uchar occ = coarse[(od.cell.z * odims.y + od.cell.y) * odims.x + od.cell.x];
+                if (to_out > od.t && occ < 2) {
+                    /* a coarse cell of bricks all on one side (0: outside, 1: inside) */
+                    hit = im_enter_side(&fld, r, od.t, occ == 1, &in, cell, t0, refine_iters,
+                                        &gn, &cost);
+                }
+                if (to_out > od.t && occ == 2) {
+                    blo = od.cell * IM_COARSE;
+                    bhi = min(blo + IM_COARSE, bdims.xyz) - 1;
+                    im_dda_init(&bd, r, od.t, bsize, blo, bhi);
+                    bricks = 1;
+                } else {
+                    if (hit >= 0.0f || to_out >= t1 || !im_dda_step(&od, olo, ohi)) break;
+                    continue;
+                }
+            }
             int blast = im_dda_exit(&bd) >= to_out || im_dda_last(&bd, blo, bhi);
             float tb_out = blast ? to_out : im_dda_exit(&bd);
             int slot = brick_table[(bd.cell.z * bdims.y + bd.cell.y) * bdims.x + bd.cell.x];
@@ -504,11 +519,13 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                     im_dda_step(&cd, clo, chi);
                 }
             }
-            if (hit >= 0.0f || blast) break;
-            im_dda_step(&bd, blo, bhi);
+            if (hit >= 0.0f) break;
+            if (!blast) {
+                im_dda_step(&bd, blo, bhi);
+                continue;
             }
-          }
-          if (hit >= 0.0f || to_out >= t1 || !im_dda_step(&od, olo, ohi)) break;
+            bricks = 0;
+            if (to_out >= t1 || !im_dda_step(&od, olo, ohi)) break;
         }
     }
     IM_WRITE_PIXEL_N(fld, r, hit, cost,

@@ -131,11 +131,12 @@ typedef struct {
 
 /* The first crossing of F = T on [s->t, tb] starting on side `in` (1: F > T at s->t), or -1
  * with *s at or past tb (the last step may go on up to t_max >= tb: F is proven on one side up
- * to s->t, and so is whatever lies there). Each step is at most the longer of |F - T| / L (L the Lipschitz bound over the
- * segment ahead) and im_safe_step2's second-order safe step (F's slope at the point, the bound
- * on |F''|), so F cannot cross within it; where that is below h_min (a ray grazing the surface)
- * the ray steps h_min and looks at the side: only a pocket thinner than h_min can be missed. A
- * crossing is polished by im_bracket_newton to `tol` (*gn: the normal there). */
+ * to s->t, and so is whatever lies there). Each step is at most the longer of |F - T| / L (L
+ * the Lipschitz bound over the segment ahead) and im_safe_step2's second-order safe step (F's
+ * slope at the point, the bound on |F''|), so F cannot cross within it; where that is below
+ * h_min (a ray grazing the surface) the ray steps h_min and looks at the side: only a pocket
+ * thinner than h_min can be missed. A crossing is polished by im_bracket_newton to `tol`
+ * (*gn: the normal there). */
 inline float im_segment_trace(const im_field_t *fld, im_ray_t r, im_seg_state_t *s, float tb,
                               float t_max, int in, float h_min, int max_steps, int iters,
                               float tol, float4 *gn, int *cost)
