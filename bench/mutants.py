@@ -198,8 +198,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         name="coarse-skips-stored",
         file="kernels/im_entry.cl",
-        original="if (to_out > od.t && occ == 2) {",
-        replacement="if (to_out > od.t && occ == 2 && (od.cell.x & 1) == 0) {",
+        original="} else if (to_out > od.t) {",
+        replacement="} else if (to_out > od.t && (od.cell.x & 1) == 0) {",
         tests=("tests/render/test_engine.py", "tests/render/test_first_hit.py"),
         why="im_render_grid: every other column of mixed coarse cells crossed without walking "
         "its bricks loses the surface in them",

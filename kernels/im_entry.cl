@@ -377,6 +377,94 @@ inline float im_grid_graze(const im_field_t *fld, im_ray_t r, float tp, int befo
                           max(refine_iters, 1), IM_REFINE_TOL * cell, gn, cost);
 }
 
+/* One stored brick of the grid walk: the ray over [bd->t, tb_out] through the brick's cells
+ * (corners bc, cell masks bm), carrying the side it is on (*in) and, in the no-miss mode, its
+ * segment trace of F (*seg). In an alive cell the interpolant's exact first root is found. The
+ * hit, or -1. */
+inline float im_grid_brick(const im_field_t *fld, im_ray_t r, const im_dda_t *bd, float tb_out,
+                           __global const float *bc, __global const uint *bm, float cell,
+                           float t0, int bisect_iters, int refine_iters, int *in,
+                           im_seg_state_t *seg, float4 *gn, int *cost)
+{
+    const float inv_cell = 1.0f / cell;
+    float hit = -1.0f;
+    int3 clo = bd->cell * IM_BRICK, chi = clo + (IM_BRICK - 1);
+    im_dda_t cd;
+    im_dda_init(&cd, r, bd->t, cell, clo, chi);
+    for (int cguard = 3 * IM_BRICK + 3; cguard > 0; --cguard) {
+        int last = im_dda_exit(&cd) >= tb_out || im_dda_last(&cd, clo, chi);
+        float tc_out = last ? tb_out : im_dda_exit(&cd);
+        if (tc_out > cd.t) {
+            int3 l = cd.cell - clo;
+            int li = (l.z * IM_BRICK + l.y) * IM_BRICK + l.x;
+            uint bit = 1u << (li & 31);
+#if IM_NO_MISS
+            int maybe = ((bm[li >> 5] | bm[2 * IM_MASK_WORDS + (li >> 5)]) & bit) != 0;
+            if (seg->t >= tc_out) {
+                /* a trace of F went past the whole cell: no crossing in it */
+            } else if (!maybe) {
+                /* F is on one side of T all over the cell (its bound says so) */
+                int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
+                hit = im_enter_side(fld, r, cd.t, side, in, cell, t0,
+                                    refine_iters, gn, cost);
+                if (hit >= 0.0f) break;
+            } else {
+                /* alive or maybe: F itself, with Lipschitz-safe steps; the ray's
+                 * side is F's own, proven at every cell it passed */
+                hit = im_grid_trace(fld, r, cd.t, tc_out, tb_out, in, seg,
+                                    cell, t0, refine_iters, gn, cost);
+                if (hit >= 0.0f) break;
+            }
+#else
+            if (bm[li >> 5] & bit) {
+                const int E = IM_BRICK + 1;
+                int base = (l.z * E + l.y) * E + l.x;
+                float c[8] = {bc[base], bc[base + 1], bc[base + E], bc[base + E + 1],
+                              bc[base + E * E], bc[base + E * E + 1],
+                              bc[base + E * E + E], bc[base + E * E + E + 1]};
+                float3 clow = convert_float3(cd.cell) * cell;
+                float3 ua = clamp((im_at(r, cd.t) - clow) * inv_cell, 0.0f, 1.0f);
+                float3 ub = clamp((im_at(r, tc_out) - clow) * inv_cell, 0.0f, 1.0f);
+                float4 k = im_cell_cubic(c, ua, ub);
+                ++*cost;
+                if (*in < 0) *in = k.x > 0.0f;
+                /* at most three roots and a crossing on the entry face */
+                float x0 = 0.0f;
+                for (int root = 0; root < 4; ++root) {
+                    float after, near, gap;
+                    float x = im_cubic_first_root(k, *in, x0, bisect_iters, &after,
+                                                  &near, &gap);
+                    if (x < 0.0f) {
+                        /* the ray grazes the interpolant's surface: F, which
+                         * differs from it by the interpolation error, may cross */
+                        if (near >= 0.0f && gap < IM_GRAZE * im_range8(c))
+                            hit = im_grid_graze(fld, r, mix(cd.t, tc_out, near), *in,
+                                                cell, t0, refine_iters, gn, cost);
+                        break;
+                    }
+                    hit = im_grid_hit(fld, r, mix(cd.t, tc_out, x), *in, cell, t0,
+                                      refine_iters, gn, cost);
+                    if (hit >= 0.0f) break;
+                    /* spurious: the ray goes on, now on the interpolant's other side */
+                    *in = !*in;
+                    x0 = after;
+                }
+                if (hit >= 0.0f) break;
+                *in = im_cubic_at(k, 1.0f) > 0.0f;
+            } else {
+                int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
+                hit = im_enter_side(fld, r, cd.t, side, in, cell, t0,
+                                    refine_iters, gn, cost);
+                if (hit >= 0.0f) break;
+            }
+#endif
+        }
+        if (last) break;
+        im_dda_step(&cd, clo, chi);
+    }
+    return hit;
+}
+
 /* The grid method, one work-item per pixel of rows [row0, row0 + global_size(1)).
  *
  * The ray carries one sign sequence of F - T through the whole lattice: `in` (-1 until known,
@@ -395,7 +483,6 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
     IM_PRIMARY_RAY(pix, r);
     IM_FIELD_FILL(fld);
     const float bsize = cell * IM_BRICK;
-    const float inv_cell = 1.0f / cell;
     float t0 = t_near, t1 = t_far, hit = -1.0f;
     int cost = 0;
     float4 gn = (float4)(0.0f); /* grad F at the hit, when its refinement had it (w = 1) */
@@ -404,128 +491,40 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
         int3 olo = (int3)(0), ohi = odims.xyz - 1;
         im_dda_init(&od, r, t0, bsize * IM_COARSE, olo, ohi);
         int in = -1;
-#if IM_NO_MISS
-        im_seg_state_t seg; /* the segment trace of the last traced cell */
+        im_seg_state_t seg; /* the no-miss mode's segment trace of the last traced cell */
         seg.t = -INFINITY;
-#endif
-        /* One loop walks both levels: a coarse step, or a brick step inside the mixed coarse
-         * cell [od.t, to_out] (`bricks`), whose last brick ends where the coarse cell does. */
-        int bricks = 0;
-        float to_out = t0;
-        int3 blo = (int3)(0), bhi = (int3)(0);
-        /* at most this many coarse cells, each of at most 3 IM_COARSE + 3 bricks */
-        int guard = (odims.x + odims.y + odims.z + 3) * (3 * IM_COARSE + 4);
-        for (; guard > 0; --guard) {
-            if (!bricks) {
-                to_out = fmin(im_dda_exit(&od), t1);
-                uchar occ = coarse[(od.cell.z * odims.y + od.cell.y) * odims.x + od.cell.x];
-                if (to_out > od.t && occ < 2) {
-                    /* a coarse cell of bricks all on one side (0: outside, 1: inside) */
-                    hit = im_enter_side(&fld, r, od.t, occ == 1, &in, cell, t0, refine_iters,
-                                        &gn, &cost);
-                }
-                if (to_out > od.t && occ == 2) {
-                    blo = od.cell * IM_COARSE;
-                    bhi = min(blo + IM_COARSE, bdims.xyz) - 1;
-                    im_dda_init(&bd, r, od.t, bsize, blo, bhi);
-                    bricks = 1;
-                } else {
-                    if (hit >= 0.0f || to_out >= t1 || !im_dda_step(&od, olo, ohi)) break;
-                    continue;
-                }
-            }
-            int blast = im_dda_exit(&bd) >= to_out || im_dda_last(&bd, blo, bhi);
-            float tb_out = blast ? to_out : im_dda_exit(&bd);
-            int slot = brick_table[(bd.cell.z * bdims.y + bd.cell.y) * bdims.x + bd.cell.x];
-            if (tb_out > bd.t && slot < 0) {
-                /* a brick without a stored corner is all on one side */
-                hit = im_enter_side(&fld, r, bd.t, slot == IM_SLOT_INSIDE, &in, cell, t0,
-                                    refine_iters, &gn, &cost);
-            } else if (tb_out > bd.t) {
-                __global const float *bc = corners + (size_t)slot * IM_BRICK_CORNERS;
-                __global const uint *bm = masks + (size_t)slot * IM_MASK_SETS * IM_MASK_WORDS;
-                int3 clo = bd.cell * IM_BRICK, chi = clo + (IM_BRICK - 1);
-                im_dda_t cd;
-                im_dda_init(&cd, r, bd.t, cell, clo, chi);
-                for (int cguard = 3 * IM_BRICK + 3; cguard > 0; --cguard) {
-                    int last = im_dda_exit(&cd) >= tb_out || im_dda_last(&cd, clo, chi);
-                    float tc_out = last ? tb_out : im_dda_exit(&cd);
-                    if (tc_out > cd.t) {
-                        int3 l = cd.cell - clo;
-                        int li = (l.z * IM_BRICK + l.y) * IM_BRICK + l.x;
-                        uint bit = 1u << (li & 31);
-#if IM_NO_MISS
-                        int maybe = ((bm[li >> 5] | bm[2 * IM_MASK_WORDS + (li >> 5)]) & bit) != 0;
-                        if (seg.t >= tc_out) {
-                            /* a trace of F went past the whole cell: no crossing in it */
-                        } else if (!maybe) {
-                            /* F is on one side of T all over the cell (its bound says so) */
-                            int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
-                            hit = im_enter_side(&fld, r, cd.t, side, &in, cell, t0,
-                                                refine_iters, &gn, &cost);
-                            if (hit >= 0.0f) break;
-                        } else {
-                            /* alive or maybe: F itself, with Lipschitz-safe steps; the ray's
-                             * side is F's own, proven at every cell it passed */
-                            hit = im_grid_trace(&fld, r, cd.t, tc_out, tb_out, &in, &seg,
-                                                cell, t0, refine_iters, &gn, &cost);
-                            if (hit >= 0.0f) break;
-                        }
-#else
-                        if (bm[li >> 5] & bit) {
-                            const int E = IM_BRICK + 1;
-                            int base = (l.z * E + l.y) * E + l.x;
-                            float c[8] = {bc[base], bc[base + 1], bc[base + E], bc[base + E + 1],
-                                          bc[base + E * E], bc[base + E * E + 1],
-                                          bc[base + E * E + E], bc[base + E * E + E + 1]};
-                            float3 clow = convert_float3(cd.cell) * cell;
-                            float3 ua = clamp((im_at(r, cd.t) - clow) * inv_cell, 0.0f, 1.0f);
-                            float3 ub = clamp((im_at(r, tc_out) - clow) * inv_cell, 0.0f, 1.0f);
-                            float4 k = im_cell_cubic(c, ua, ub);
-                            ++cost;
-                            if (in < 0) in = k.x > 0.0f;
-                            /* at most three roots and a crossing on the entry face */
-                            float x0 = 0.0f;
-                            for (int root = 0; root < 4; ++root) {
-                                float after, near, gap;
-                                float x = im_cubic_first_root(k, in, x0, bisect_iters, &after,
-                                                              &near, &gap);
-                                if (x < 0.0f) {
-                                    /* the ray grazes the interpolant's surface: F, which
-                                     * differs from it by the interpolation error, may cross */
-                                    if (near >= 0.0f && gap < IM_GRAZE * im_range8(c))
-                                        hit = im_grid_graze(&fld, r, mix(cd.t, tc_out, near), in,
-                                                            cell, t0, refine_iters, &gn, &cost);
-                                    break;
-                                }
-                                hit = im_grid_hit(&fld, r, mix(cd.t, tc_out, x), in, cell, t0,
-                                                  refine_iters, &gn, &cost);
-                                if (hit >= 0.0f) break;
-                                /* spurious: the ray goes on, now on the interpolant's other side */
-                                in = !in;
-                                x0 = after;
-                            }
-                            if (hit >= 0.0f) break;
-                            in = im_cubic_at(k, 1.0f) > 0.0f;
-                        } else {
-                            int side = (bm[IM_MASK_WORDS + (li >> 5)] & bit) != 0;
-                            hit = im_enter_side(&fld, r, cd.t, side, &in, cell, t0,
-                                                refine_iters, &gn, &cost);
-                            if (hit >= 0.0f) break;
-                        }
-#endif
+        for (int oguard = odims.x + odims.y + odims.z + 3; oguard > 0; --oguard) {
+            float to_out = fmin(im_dda_exit(&od), t1);
+            uchar occ = coarse[(od.cell.z * odims.y + od.cell.y) * odims.x + od.cell.x];
+            if (to_out > od.t && occ < 2) {
+                /* a coarse cell of bricks all on one side (0: outside, 1: inside) */
+                hit = im_enter_side(&fld, r, od.t, occ == 1, &in, cell, t0, refine_iters, &gn,
+                                    &cost);
+            } else if (to_out > od.t) {
+                /* its bricks, the last one ending where the coarse cell does */
+                int3 blo = od.cell * IM_COARSE, bhi = min(blo + IM_COARSE, bdims.xyz) - 1;
+                im_dda_init(&bd, r, od.t, bsize, blo, bhi);
+                for (int guard = 3 * IM_COARSE + 3; guard > 0; --guard) {
+                    int blast = im_dda_exit(&bd) >= to_out || im_dda_last(&bd, blo, bhi);
+                    float tb_out = blast ? to_out : im_dda_exit(&bd);
+                    int slot = brick_table[(bd.cell.z * bdims.y + bd.cell.y) * bdims.x +
+                                           bd.cell.x];
+                    if (tb_out > bd.t && slot < 0) {
+                        /* a brick without a stored corner is all on one side */
+                        hit = im_enter_side(&fld, r, bd.t, slot == IM_SLOT_INSIDE, &in, cell,
+                                            t0, refine_iters, &gn, &cost);
+                    } else if (tb_out > bd.t) {
+                        hit = im_grid_brick(&fld, r, &bd, tb_out,
+                                            corners + (size_t)slot * IM_BRICK_CORNERS,
+                                            masks + (size_t)slot * IM_MASK_SETS * IM_MASK_WORDS,
+                                            cell, t0, bisect_iters, refine_iters, &in, &seg,
+                                            &gn, &cost);
                     }
-                    if (last) break;
-                    im_dda_step(&cd, clo, chi);
+                    if (hit >= 0.0f || blast) break;
+                    im_dda_step(&bd, blo, bhi);
                 }
             }
-            if (hit >= 0.0f) break;
-            if (!blast) {
-                im_dda_step(&bd, blo, bhi);
-                continue;
-            }
-            bricks = 0;
-            if (to_out >= t1 || !im_dda_step(&od, olo, ohi)) break;
+            if (hit >= 0.0f || to_out >= t1 || !im_dda_step(&od, olo, ohi)) break;
         }
     }
     IM_WRITE_PIXEL_N(fld, r, hit, cost,

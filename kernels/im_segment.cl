@@ -122,13 +122,6 @@ inline float im_monotone_reach(float g, float slope, float m2, float t, float t_
     return (t + h <= t_seg && m2 * h < -u) ? t + h : t;
 }
 
-/* Where a segment trace stands: at t, g = F - T and its slope (NAN: not known), and the next
- * segment to try. A trace that ends without a crossing leaves it at its end, so a trace that
- * goes on from there (the no-miss mode's next cell) needs no new evaluation. */
-typedef struct {
-    float t, g, slope, delta;
-} im_seg_state_t;
-
 /* The first crossing of F = T on [s->t, tb] starting on side `in` (1: F > T at s->t), or -1
  * with *s at or past tb (the last step may go on up to t_max >= tb: F is proven on one side up
  * to s->t, and so is whatever lies there). Each step is at most the longer of |F - T| / L (L

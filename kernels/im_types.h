@@ -24,6 +24,13 @@ typedef struct {
 #endif
 } im_field_t;
 
+/* Where a segment trace (im_segment.cl) stands: at t, g = F - T and its slope (NAN: not known),
+ * and the next segment to try. A trace that ends without a crossing leaves it at its end, so a
+ * trace that goes on from there (the no-miss mode's next cell) needs no new evaluation. */
+typedef struct {
+    float t, g, slope, delta;
+} im_seg_state_t;
+
 /* One ray in the local frame. */
 typedef struct {
     float3 o;
