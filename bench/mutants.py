@@ -128,7 +128,7 @@ MUTANTS: list[Mutant] = [
         file="kernels/im_entry.cl",
         original="in = im_cubic_at(k, 1.0f) > 0.0f;",
         replacement="in = -1;",
-        tests=("tests/render/test_first_hit.py",),
+        tests=("tests/kernels/test_sign_carry.py", "tests/render/test_first_hit.py"),
         why="im_render_grid: the ray forgets its side after each alive cell, so a sign change "
         "between two cells (the README's exit-surface pixel) is lost",
     ),
