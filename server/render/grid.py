@@ -218,9 +218,10 @@ class Preparation:
     def _tighten(self, prep: P.FieldPrep) -> P.FieldPrep:
         """Shrinks the bound to the coarse boxes whose conservative bound on F reaches T."""
         lat = P.make_lattice(prep.box_hi, TIGHTEN_RESOLUTION, 1)
-        # bins of 4 boxes a side: the same bounds (a vertex that cannot reach a box adds
-        # nothing to it) from a quarter of the finest binning's entries, built on the host
-        bins = P.build_bins(prep, lat, k=4)
+        # bins of at least 4 boxes a side (coarser where the entry budget needs it): the same
+        # bounds (a vertex that cannot reach a box adds nothing to it) from a fraction of the
+        # finest binning's entries, built on the host
+        bins = P.build_bins(prep, lat, min_k=4)
         fargs = field_args(self.dev, self.scene, self.spec, prep, bins)
         nb = lat.bricks
         zz, yy, xx = np.meshgrid(*(np.arange(n) for n in nb[::-1]), indexing="ij")

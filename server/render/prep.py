@@ -266,9 +266,9 @@ def _bin_ranges(prep: FieldPrep, size: float, dims: np.ndarray) -> tuple[np.ndar
     return lo, hi
 
 
-def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None) -> Bins:
+def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None, min_k: int = 1) -> Bins:
     """Bins of k bricks a side, aligned to whole bricks. Without k, the finest power of two
-    that the entry budget allows."""
+    from min_k up that the entry budget allows."""
     n = prep.pos.shape[0]
     nb = np.asarray(lat.bricks, dtype=np.int64)
 
@@ -285,7 +285,7 @@ def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None) -> Bins:
         # infinite-support field puts every vertex in every bin). Take the coarsest bins whose
         # average list is within 25% of the shortest one the entry budget allows.
         cands = []
-        kk = 1
+        kk = min_k
         while True:
             dims, _, _, _, counts = layout(kk)
             entries, nbins = int(counts.sum()), int(np.prod(dims))
