@@ -148,8 +148,7 @@ __kernel void im_classify_bricks(IM_FIELD_ARGS, __global const int4 *bricks, con
     IM_FIELD_FILL(fld);
     int4 b = bricks[k];
     float3 lo = convert_float3(b.xyz) * brick_size;
-    int3 bc = b.xyz / bin_bricks;
-    int bin = (bc.z * bin_dims.y + bc.y) * bin_dims.x + bc.x;
+    int bin = im_box_bin(&fld, b.xyz, bin_bricks);
     out[k] = im_classify(im_box_bounds(&fld, bin, lo, lo + brick_size), nlo, nhi, threshold);
 }
 
@@ -171,9 +170,7 @@ __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const 
     int3 b = bricks[slot].xyz;
     int3 base = b * IM_BRICK + (int3)(0, row % E, row / E);
     float3 p0 = convert_float3(base) * cell;
-    /* the brick's bin: it lists every vertex whose support reaches the brick, faces included */
-    int3 bc = b / bin_bricks;
-    int bin = (bc.z * bin_dims.y + bc.y) * bin_dims.x + bc.x;
+    int bin = im_box_bin(&fld, b, bin_bricks);
     float d[IM_BRICK + 1];
     for (int i = 0; i < E; ++i) d[i] = 0.0f;
     int end = fld.bin_start[bin + 1];
@@ -289,8 +286,7 @@ __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const i
     }
     if (count == 0) return;
     int4 b = bricks[k];
-    int3 bc = b.xyz / bin_bricks;
-    int bin = (bc.z * bin_dims.y + bc.y) * bin_dims.x + bc.x;
+    int bin = im_box_bin(&fld, b.xyz, bin_bricks);
     float3 blo = convert_float3(b.xyz * IM_BRICK + bl) * cell;
     if (im_classify(im_box_bounds(&fld, bin, blo, blo + 2.0f * cell), nlo, nhi, threshold) != 2)
         return;

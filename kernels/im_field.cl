@@ -42,6 +42,14 @@ inline int im_bin_of(const im_field_t *fld, float3 p)
     return (c.z * fld->bin_dims.y + c.y) * fld->bin_dims.x + c.x;
 }
 
+/* The bin holding box `box` of a lattice whose bins are `per_bin` boxes a side: it lists every
+ * vertex whose support reaches the box, faces included. */
+inline int im_box_bin(const im_field_t *fld, int3 box, int per_bin)
+{
+    int3 c = box / per_bin;
+    return (c.z * fld->bin_dims.y + c.y) * fld->bin_dims.x + c.x;
+}
+
 /* D(p): the sum of the terms of every vertex listed in p's bin. */
 inline float im_density(const im_field_t *fld, float3 p)
 {
