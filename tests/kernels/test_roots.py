@@ -169,17 +169,22 @@ def sphere_scene() -> Scene:
     )
 
 
+def _sphere_field(renderer):
+    """sphere_scene's local frame, its 40-cell lattice and the field's kernel arguments."""
+    scene = sphere_scene()
+    prep = P.prepare_field(scene)
+    lat = P.make_lattice(prep.box_hi, 40, BRICK)
+    bins = P.build_bins(prep, lat)
+    return prep, lat, field_args(renderer.dev, scene, KernelSpec.for_scene(scene), prep, bins)
+
+
 @pytest.mark.parametrize("offset_cells", [-3.5, -1.0, -0.3, 0.0, 0.3, 1.0, 3.5])
 def test_refinement_finds_the_true_root_up_to_cells_away(program, offset_cells):
     """The true-field search is sized in cells, not from the ray's segment in the cell: an
     interpolant root several cells from F's root (a ray that clipped a cell's corner, a coarse
     grid) is moved to F's root, never declared spurious."""
     renderer, prg = program
-    scene = sphere_scene()
-    prep = P.prepare_field(scene)
-    lat = P.make_lattice(prep.box_hi, 40, BRICK)
-    bins = P.build_bins(prep, lat)
-    fargs = field_args(renderer.dev, scene, KernelSpec.for_scene(scene), prep, bins)
+    prep, lat, fargs = _sphere_field(renderer)
     o = np.array([0.0, 0.0, 5.0]) - prep.origin
     d = np.array([0.0, 0.0, -1.0])
     t_true = 5.0 - np.sqrt(0.5)
@@ -202,11 +207,7 @@ def test_refinement_declares_a_crossing_that_f_only_grazes_spurious(program, z0)
     within its reach, next to the peak, on the outside: only the sign change that must confirm
     its root keeps it from being taken for a hit (bench/mutants.py newton-unconfirmed)."""
     renderer, prg = program
-    scene = sphere_scene()
-    prep = P.prepare_field(scene)
-    lat = P.make_lattice(prep.box_hi, 40, BRICK)
-    bins = P.build_bins(prep, lat)
-    fargs = field_args(renderer.dev, scene, KernelSpec.for_scene(scene), prep, bins)
+    prep, lat, fargs = _sphere_field(renderer)
     peak = 0.125 - 2e-6  # F's largest value along the ray: (1 - b^2)^3
     b = np.sqrt(1.0 - peak ** (1.0 / 3.0))
     o = np.array([b, 0.0, 5.0]) - prep.origin

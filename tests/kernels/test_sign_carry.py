@@ -53,12 +53,11 @@ def _program(renderer):
     return prg, fargs
 
 
-def _hit(renderer, face_value: float) -> float:
+def _hit(renderer, prg, fargs, face_value: float) -> float:
     e = BRICK + 1
     c = np.ones((e, e, e), np.float32)  # [z, y, x]
     c[0:2, 0:2, 0] = -1.0
     c[0:2, 0:2, 1] = face_value
-    prg, fargs = _program(renderer)
     buf = renderer.dev.buf
     masks_dev = renderer.dev.out(4 * 2 * MASK_WORDS)
     alive_dev = renderer.dev.out(1)
@@ -76,8 +75,9 @@ def _hit(renderer, face_value: float) -> float:
 
 
 def test_a_crossing_on_the_face_after_an_alive_cell_is_the_hit(renderer):
+    prg, fargs = _program(renderer)
     # the interpolant reaches T exactly at the face; the next cell is inside: the hit is there
-    assert abs(_hit(renderer, 1e-9) - 0.5) < 1e-6
+    assert abs(_hit(renderer, prg, fargs, 1e-9) - 0.5) < 1e-6
     # a face value that float32 keeps: the interpolant crosses inside A, just before the face
-    t = _hit(renderer, 1e-3)
+    t = _hit(renderer, prg, fargs, 1e-3)
     assert 0.49 < t < 0.5
