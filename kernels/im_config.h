@@ -112,8 +112,11 @@
 #define IM_NO_MISS_STEP (1.0f / 256.0f)
 #define IM_NO_MISS_MAX_STEPS 1024
 
-/* The grid's regula falsi on the true field stops once its bracket is this many cells long. */
-#define IM_REFINE_TOL 1e-3f
+/* The grid's polish on the true field (Newton, regula falsi) stops once its bracket is this many
+ * cells long: at the coarsest grid "auto" picks (20 cells) about 5e-7 of the box, near float32's
+ * resolution of t, so a coarse grid's depth is as exact as a fine one's (Newton converges
+ * quadratically: a step or so more per hit). */
+#define IM_REFINE_TOL 1e-5f
 
 /* The singular floor of inverse_square: k(q) = 1 / max(q, IM_Q_FLOOR) (FIELD.md). */
 #define IM_Q_FLOOR 1e-12f
