@@ -56,7 +56,7 @@ paths:
               schema:
                 type: string
             X-Isomarch-Method:
-              description: '''grid'' or ''march'''
+              description: '''grid'', ''march'' or ''segment'''
               schema:
                 type: string
             X-Isomarch-Prep-Seconds:
@@ -1971,12 +1971,27 @@ components:
       description: Quality knobs of the grid method (the 2005 note's method).
       properties:
         resolution:
-          default: 160
-          description: cells along the longest axis of the surface's bounding box
-          maximum: 4096
-          minimum: 4
+          anyOf:
+          - maximum: 4096
+            minimum: 4
+            type: integer
+          - const: auto
+            type: string
+          default: auto
+          description: 'cells along the longest axis of the surface''s bounding box; ''auto'': so that
+            a cell covers about cell_pixels pixels on screen (the box''s bounding sphere as the camera
+            sees it, at most the image''s diagonal) and is no larger than the vertices'' median support
+            radius, rounded to the nearest of 20, 40, 80 and 160 (the frame''s stats give the choice:
+            resolution, resolution_from, footprint_px)'
           title: Resolution
-          type: integer
+        cell_pixels:
+          default: 4.0
+          description: 'with resolution ''auto'': the size of a cell on screen, in pixels (smaller: a
+            finer grid, more preparation, fewer cells for a ray to walk)'
+          maximum: 64
+          minimum: 1
+          title: Cell Pixels
+          type: number
         substeps:
           default: 4
           deprecated: true
@@ -1987,10 +2002,11 @@ components:
           title: Substeps
           type: integer
         no_miss:
-          default: false
+          default: true
           description: 'trace the cells whose corners agree but whose conservative bound on F admits a
             crossing (''maybe'' cells: sub-cell features, grazing rims) on the true field with Lipschitz-safe
-            steps (segment tracing), so no crossing wider than the smallest step is missed'
+            steps (segment tracing), so no crossing wider than the smallest step is missed (false: only
+            the corners'' interpolant, faster where sub-cell features do not matter, and it misses them)'
           title: No Miss
           type: boolean
         front:
@@ -2727,7 +2743,7 @@ components:
         method:
           type: string
           title: Method
-          description: '''grid'' or ''march'''
+          description: '''grid'', ''march'' or ''segment'''
         width:
           type: integer
           title: Width
@@ -2745,7 +2761,8 @@ components:
           - type: integer
           - type: 'null'
           title: Cells
-          description: dense grid cells (grid method); null for march
+          description: 'dense grid cells (grid method; with grid.resolution ''auto'', of the finest grid
+            it can choose, 160 cells along the box: the render may take fewer); null for march and segment'
         grid_shape:
           anyOf:
           - items:
@@ -2753,7 +2770,7 @@ components:
             type: array
           - type: 'null'
           title: Grid Shape
-          description: cells along x, y, z; null for march
+          description: cells along x, y, z, as for cells; null for march and segment
         memory_bytes_estimate:
           anyOf:
           - type: integer
@@ -2805,9 +2822,10 @@ components:
         grid:
           $ref: '#/components/schemas/GridSettings'
           default:
-            resolution: 160
+            resolution: auto
+            cell_pixels: 4.0
             substeps: 4
-            no_miss: false
+            no_miss: true
             front: octree
         march:
           $ref: '#/components/schemas/MarchSettings'
@@ -2884,9 +2902,10 @@ components:
           default:
             method: grid
             grid:
+              cell_pixels: 4.0
               front: octree
-              no_miss: false
-              resolution: 160
+              no_miss: true
+              resolution: auto
               substeps: 4
             march:
               steps: 640
@@ -3020,6 +3039,7 @@ components:
           - /render/method
           - /render/grid
           - /render/grid/resolution
+          - /render/grid/cell_pixels
           - /render/grid/substeps
           - /render/grid/no_miss
           - /render/grid/front

@@ -119,7 +119,7 @@ def check_cost_limits(scene: Scene, est: Estimate, svc: Service) -> None:
         shape = "x".join(str(c) for c in est.grid_shape)
         raise limit_error(
             "render.grid.resolution",
-            f"render.grid.resolution = {scene.render.grid.resolution} gives a grid of "
+            f"render.grid.resolution = {scene.render.grid.resolution} gives a grid of up to "
             f"{shape or cells} = {cells} cells, which",
             limit,
             "max_grid_cells",

@@ -491,13 +491,14 @@ def _check_file_frame(checked: CheckedFrame, svc: Service) -> None:
         )
     scene = checked.scene
     if scene.render.method == "grid":
-        res = scene.render.grid.resolution
+        res = scene.render.grid.resolution_bound
         cells = file_grid_cells_bound(res)
         if cells > s.max_grid_cells:
             raise ApiError(
                 422,
                 "limit_exceeded",
-                f"render.grid.resolution = {res} may give a grid of up to {cells} cells for "
+                f"render.grid.resolution = {scene.render.grid.resolution!r} (at most {res} "
+                f"cells along the box) may give a grid of up to {cells} cells for "
                 "the points of a stored file (they are read only when the frame renders, so "
                 "the bound that holds for any points is checked), which is over the limit of "
                 f"{s.max_grid_cells} (setting max_grid_cells): lower the resolution",

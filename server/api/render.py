@@ -152,7 +152,7 @@ RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {
                 "time spent writing the file (EXR or PNG)", "number"
             ),
             "X-Isomarch-Device": header_doc("the OpenCL device that rendered the frame"),
-            "X-Isomarch-Method": header_doc("'grid' or 'march'"),
+            "X-Isomarch-Method": header_doc("'grid', 'march' or 'segment'"),
             "X-Isomarch-Prep-Seconds": header_doc("host and device preparation time", "number"),
             "X-Isomarch-Render-Seconds": header_doc("time in the render kernels", "number"),
             "X-Isomarch-Total-Seconds": header_doc("the renderer's whole time", "number"),

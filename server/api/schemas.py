@@ -172,13 +172,19 @@ class RenderCheck(_Body):
     ok: Literal[True] = Field(
         description="always true: a scene that a render would refuse gets that render's error"
     )
-    method: str = Field(description="'grid' or 'march'")
+    method: str = Field(description="'grid', 'march' or 'segment'")
     width: int
     height: int
     pixels: int
     vertices: int
-    cells: int | None = Field(description="dense grid cells (grid method); null for march")
-    grid_shape: list[int] | None = Field(description="cells along x, y, z; null for march")
+    cells: int | None = Field(
+        description="dense grid cells (grid method; with grid.resolution 'auto', of the "
+        "finest grid it can choose, 160 cells along the box: the render may take fewer); "
+        "null for march and segment"
+    )
+    grid_shape: list[int] | None = Field(
+        description="cells along x, y, z, as for cells; null for march and segment"
+    )
     memory_bytes_estimate: int | None = Field(description="device memory the render needs")
     kernel_spec: dict[str, Any] = Field(
         description="the compile-time facts that select the kernel variant for this scene"

@@ -36,6 +36,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pyopencl as cl
@@ -43,7 +44,8 @@ import pyopencl as cl
 from . import prep as P
 from .device import Device, RenderCancelled, list_devices
 from .estimate import FrameStats
-from .grid import GridState, Preparation, Prepared, prepared_key
+from .grid import GridState, Preparation, Prepared, bound_key, prepared_key
+from .lattice import grid_resolution
 from .program import ProgramCache
 from .scene import Camera, Scene
 from .spec import KernelSpec
@@ -100,6 +102,8 @@ class Renderer:
         self.dev = Device(device, cache_dir)
         self._lock = threading.Lock()
         self._prepared: OrderedDict[str, Prepared] = OrderedDict()
+        #: stage 1's bounds by field content (host arrays; the camera picks the resolution)
+        self._bounds: OrderedDict[str, P.FieldPrep] = OrderedDict()
         #: bounds of the prepared-field cache (entries 0: every frame prepares its own)
         self.prepared_entries = PREPARED_ENTRIES
         self.prepared_bytes = PREPARED_BYTES
@@ -140,7 +144,11 @@ class Renderer:
             scene = scene.model_copy(
                 update={"render": scene.render.model_copy(update={"method": "grid"})}
             )
-            ready = self.preparation(scene, cancel).run({})
+            spec = KernelSpec.for_scene(scene)
+            built = self.dev.programs.get(spec)
+            stats: FrameStats = {}
+            bound, res = self._bound(scene, spec, built, cancel, None, stats)
+            ready = Preparation(self.dev, scene, spec, built, cancel).run(stats, bound, res)
             self.dev.forget_events()
             return ready.prep, ready.grid
 
@@ -170,15 +178,18 @@ class Renderer:
         stats["kernel_spec"] = ",".join(spec.defines())
         stats["build_s"] = time.perf_counter() - t_start
         cam = scene.camera
-        key = prepared_key(scene)
+        bound, res = self._bound(scene, spec, built, cancel, field, stats)
+        key = prepared_key(scene, res)
         ready = self._prepared.get(key)
         stats["grid_cached"] = ready is not None
         if ready is None:
-            ready = Preparation(self.dev, scene, spec, built, cancel).run(stats, field)
+            bound_s = stats["field_s"]
+            ready = Preparation(self.dev, scene, spec, built, cancel).run(stats, bound, res)
+            stats["field_s"] += bound_s
             self._keep(key, ready)
         else:
             self._prepared.move_to_end(key)
-            stats["field_s"] = stats["prep_s"] = 0.0
+            stats["prep_s"] = 0.0
         stats.update(ready.stats(scene))  # type: ignore[typeddict-item]
         if ready.prep.empty:
             stats["render_s"] = 0.0
@@ -197,6 +208,36 @@ class Renderer:
         stats["total_s"] = time.perf_counter() - t_start
         stats["width"], stats["height"] = cam.width, cam.height
         return Frame(cam, channels, stats)
+
+    def _bound(
+        self,
+        scene: Scene,
+        spec: KernelSpec,
+        built: Any,
+        cancel: Callable[[], bool] | None,
+        field: P.FieldPrep | None,
+        stats: FrameStats,
+    ) -> tuple[P.FieldPrep, int]:
+        """Stage 1's bound on the surface (kept per field content, as many as prepared
+        fields) and the grid resolution this frame's camera gives on it (lattice.py's
+        grid_resolution), recorded in ``stats`` (field_s: the bound's time, 0 when kept)."""
+        t = time.perf_counter()
+        bkey = bound_key(scene)
+        bound = self._bounds.get(bkey)
+        if bound is None:
+            bound = Preparation(self.dev, scene, spec, built, cancel).field_bound(field)
+            if self.prepared_entries > 0:
+                self._bounds[bkey] = bound
+                while len(self._bounds) > self.prepared_entries:
+                    self._bounds.popitem(last=False)
+        else:
+            self._bounds.move_to_end(bkey)
+        stats["field_s"] = time.perf_counter() - t
+        res, why, px = grid_resolution(scene.render.grid, scene.camera, bound)
+        stats["resolution"], stats["resolution_from"] = res, why
+        if px > 0:
+            stats["footprint_px"] = round(px, 1)
+        return bound, res
 
     def _keep(self, key: str, ready: Prepared) -> None:
         """Caches a prepared field, dropping the least recently used past the bounds (the

@@ -58,7 +58,7 @@ def estimate(scene: Scene) -> Estimate:
     n = int(prep.pos.shape[0])
     if prep.empty:
         return Estimate(spec, True, n, (0, 0, 0), 0, 0, 0, None, 0, prep)
-    _, lat = world_lattice(prep, scene.render.grid.resolution, BRICK)
+    _, lat = world_lattice(prep, scene.render.grid.resolution_bound, BRICK)
     cells = tuple(int(c) for c in lat.cells)
     return Estimate(
         kernel_spec=spec,
@@ -87,7 +87,7 @@ def memory_bound(scene: Scene, spec: KernelSpec, vertices: int) -> int:
     bin entries by both vertices x bins and the bins' entry budget (build_bins never exceeds
     it, or uses one bin); every brick may be kept. Antialiasing adds two bands of sample
     positions and per-sample outputs, whatever the samples and the share refined."""
-    res = scene.render.grid.resolution
+    res = scene.render.grid.resolution_bound
     per_axis = math.ceil((math.floor(res * 2.0 ** (1.0 / LADDER_STEPS)) + 1) / BRICK) + 1
     bricks = per_axis**3
     entries = min(vertices * bricks, max(P.MAX_BIN_ENTRIES, vertices))
@@ -143,6 +143,9 @@ class FrameStats(TypedDict, total=False):
     corners_evaluated: int
     corners_dense: int
     grid_bytes: int
+    resolution: int  #: cells along the box's longest axis (resolution 'auto': the one chosen)
+    resolution_from: str  #: set (in the scene), footprint or support (lattice.grid_resolution)
+    footprint_px: float  #: resolution 'auto': the box's size on screen, in pixels
     # added by a job worker (jobs/backend.py run_task)
     bytes: int  #: the EXR file's size
     sha256: str  #: the EXR file's content hash

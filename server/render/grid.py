@@ -113,18 +113,27 @@ class Prepared:
         return out
 
 
-def prepared_key(scene: Scene) -> str:
-    """Content key of what :class:`Prepared` depends on: the mesh's arrays, the field, and the
-    render settings that shape the grid and the bins (never the camera or the channels)."""
+def bound_key(scene: Scene) -> str:
+    """Content key of stage 1's bound (:meth:`Preparation.field_bound`): the mesh's arrays, the
+    field and the tail cutoff; neither the camera nor any grid setting."""
     h = hashlib.sha256()
     for arr in scene.mesh.arrays():
         h.update(np.ascontiguousarray(arr).tobytes())
-    rs = scene.render
-    # the lattice (and so the bins) follows grid.resolution whatever the method
-    grid = rs.grid.model_dump(exclude={"substeps"})
     h.update(scene.field.model_dump_json().encode())
-    h.update(repr((rs.method == "grid", grid, rs.tail_cutoff)).encode())
+    h.update(repr(scene.render.tail_cutoff).encode())
     return h.hexdigest()
+
+
+def prepared_key(scene: Scene, resolution: int) -> str:
+    """Content key of what :class:`Prepared` depends on: the bound's content (:func:`bound_key`)
+    and the render settings that shape the grid and the bins, with the resolution the frame
+    resolved (lattice.grid_resolution: 'auto' follows the camera, so two cameras of one rung
+    share the grid), never the camera itself or the channels."""
+    rs = scene.render
+    # the lattice (and so the bins) follows the resolution whatever the method
+    grid = rs.grid.model_dump(exclude={"substeps", "resolution", "cell_pixels"})
+    tail = repr((rs.method == "grid", grid, resolution)).encode()
+    return hashlib.sha256(bound_key(scene).encode() + tail).hexdigest()
 
 
 def field_args(
@@ -259,15 +268,15 @@ class Preparation:
                 break
         return prep
 
-    def run(self, stats: Any, analytic: P.FieldPrep | None = None) -> Prepared:
-        """Stages 1-3, timed into ``stats`` (field_s, prep_s; a FrameStats); ``analytic`` as
-        for :meth:`field_bound`."""
+    def run(self, stats: Any, bound: P.FieldPrep, resolution: int) -> Prepared:
+        """Stages 1-3 from stage 1's ``bound`` (:meth:`field_bound`) on a lattice of
+        ``resolution`` cells along its longest axis, timed into ``stats`` (field_s: the
+        lattice and the bins, prep_s; a FrameStats)."""
         t = time.perf_counter()
-        prep = self.field_bound(analytic)
-        if prep.empty:
+        if bound.empty:
             stats.update(field_s=time.perf_counter() - t, prep_s=0.0)
-            return Prepared(prep, None, None, [], None, 0)
-        prep, lat = world_lattice(prep, self.scene.render.grid.resolution, BRICK)
+            return Prepared(bound, None, None, [], None, 0)
+        prep, lat = world_lattice(bound, resolution, BRICK)
         bins = P.build_bins(prep, lat)
         fargs = field_args(self.dev, self.scene, self.spec, prep, bins)
         self.dev.finish()

@@ -232,8 +232,18 @@ class Camera(_Model):
 class GridSettings(_Model):
     """Quality knobs of the grid method (the 2005 note's method)."""
 
-    resolution: Annotated[int, Field(ge=4, le=4096), INTEGRAL] = Field(
-        default=160, description="cells along the longest axis of the surface's bounding box"
+    resolution: Annotated[int, Field(ge=4, le=4096), INTEGRAL] | Literal["auto"] = Field(
+        default="auto",
+        description="cells along the longest axis of the surface's bounding box; 'auto': "
+        "so that a cell covers about cell_pixels pixels on screen (the box's bounding sphere "
+        "as the camera sees it, at most the image's diagonal) and is no larger than the "
+        "vertices' median support radius, rounded to the nearest of 20, 40, 80 and 160 (the "
+        "frame's stats give the choice: resolution, resolution_from, footprint_px)",
+    )
+    cell_pixels: Annotated[float, Field(ge=1, le=64, allow_inf_nan=False)] = Field(
+        default=4.0,
+        description="with resolution 'auto': the size of a cell on screen, in pixels (smaller: "
+        "a finer grid, more preparation, fewer cells for a ray to walk)",
     )
     substeps: Annotated[int, Field(ge=1, le=64), INTEGRAL] = Field(
         default=4,
@@ -242,11 +252,12 @@ class GridSettings(_Model):
         "interpolant in each cell it crosses (accepted so that older documents still validate)",
     )
     no_miss: bool = Field(
-        default=False,
+        default=True,
         description="trace the cells whose corners agree but whose conservative bound on F "
         "admits a crossing ('maybe' cells: sub-cell features, grazing rims) on the true field "
         "with Lipschitz-safe steps (segment tracing), so no crossing wider than the smallest "
-        "step is missed",
+        "step is missed (false: only the corners' interpolant, faster where sub-cell features "
+        "do not matter, and it misses them)",
     )
     front: Literal["octree", "vertex"] = Field(
         default="octree",
@@ -255,6 +266,15 @@ class GridSettings(_Model):
         "vertices while the bound reaches T (the 2005 note's front; misses surfaces that rise "
         "between weak vertices once cells are small)",
     )
+
+    #: the rungs resolution 'auto' chooses from (the report's sweep measures each)
+    AUTO_RESOLUTIONS: ClassVar[tuple[int, ...]] = (20, 40, 80, 160)
+
+    @property
+    def resolution_bound(self) -> int:
+        """The most cells along the box's longest axis this setting can give (what the
+        service's limits and memory bounds are checked against, before any camera is seen)."""
+        return self.AUTO_RESOLUTIONS[-1] if self.resolution == "auto" else self.resolution
 
 
 class MarchSettings(_Model):

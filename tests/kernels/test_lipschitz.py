@@ -70,7 +70,8 @@ def _scene(falloff: str, noise: bool, offset: float) -> Scene:
 def test_lipschitz_bound_holds_on_dense_samples(renderer, case):
     falloff, noise, offset = CASES[case]
     scene = _scene(falloff, noise, offset)
-    spec = replace(KernelSpec.for_scene(scene), method="segment")  # compiles im_segment.cl
+    # segment's program has im_segment.cl
+    spec = replace(KernelSpec.for_scene(scene), method="segment", no_miss=False)
     prep = P.prepare_field(scene)
     lat = P.make_lattice(prep.box_hi, 32, BRICK)
     bins = P.build_bins(prep, lat)
@@ -180,7 +181,7 @@ def test_monotone_reach_brackets_the_only_root(renderer):
     m2 = 10 ** rng.uniform(-2, 3, n)
     t_seg = 10 ** rng.uniform(-2, 1, n)
     spec = KernelSpec.for_scene(_scene("soft", False, 0.0))
-    spec = replace(spec, method="segment")
+    spec = replace(spec, method="segment", no_miss=False)
     prg = cl.Program(renderer.ctx, MONO_SRC).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
     inp = np.stack([g, slope, m2, t_seg], axis=1).astype(np.float32)
     out = np.empty((n, 4), np.float32)

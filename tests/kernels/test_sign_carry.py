@@ -44,6 +44,7 @@ def _program(renderer):
         "field": {"falloff": "soft", "threshold": 0.3},
         "camera": {"position": [0, 0, 5], "look_at": [0, 0, 0], "fov_y_deg": 40, "width": 8,
                    "height": 8},
+        "render": {"grid": {"no_miss": False}},  # the interpolant's walk, what this tests
     })
     spec = KernelSpec.for_scene(scene)
     prep = P.prepare_field(scene)

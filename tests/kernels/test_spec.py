@@ -26,7 +26,7 @@ def arg_names(kernel: cl.Kernel) -> list[str]:
 def test_spec_from_scene():
     s = Scene.model_validate(DOC)
     spec = KernelSpec.for_scene(s)
-    assert spec == KernelSpec(falloff=Falloff.soft, noise=False, method="grid")
+    assert spec == KernelSpec(falloff=Falloff.soft, noise=False, method="grid", no_miss=True)
     noisy = Scene.model_validate(
         {
             **DOC,

@@ -42,7 +42,7 @@ def test_grid_cost_is_spent_near_the_surface_only(renderer):
 
 
 def test_no_miss_and_segment_count_their_steps(renderer):
-    grid = renderer.render(scene()).channels["cost"]
+    grid = renderer.render(scene(grid={"no_miss": False})).channels["cost"]
     no_miss = renderer.render(scene(grid={"no_miss": True}))
     segment = renderer.render(scene(method="segment"))
     hit = no_miss.channels["A"] > 0

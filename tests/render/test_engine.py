@@ -22,9 +22,10 @@ def small(doc: dict, w: int = 96, h: int = 72) -> dict:
     return {**doc, "camera": {**doc["camera"], "width": w, "height": h}}
 
 
-#: render settings of each method the tests hold to the reference
+#: render settings of each method the tests hold to the reference: the plain grid (the
+#: interpolant alone) at 160 cells, and the default grid (no-miss, resolution from the image)
 METHODS = {
-    "grid": {"method": "grid"},
+    "grid": {"method": "grid", "grid": {"no_miss": False, "resolution": 160}},
     "no_miss": {"method": "grid", "grid": {"no_miss": True}},
     "march": {"method": "march"},
     "segment": {"method": "segment"},
@@ -118,10 +119,10 @@ def test_each_falloff_and_noise(renderer, falloff, noise, method):
     "render, fails",
     [
         # without the true-field polish the interpolant's root is off by 4.5e-5 .. 3.2e-4
-        ({"method": "grid", "refine_iters": 0}, "depth_p99"),
+        ({"method": "grid", "refine_iters": 0, "grid": {"no_miss": False}}, "depth_p99"),
         # 4 cells along the box: every case loses pixels (measured 10 .. 89 gross; at 8 cells
         # soft and wyvill without noise and blinn with it keep every pixel)
-        ({"method": "grid", "grid": {"resolution": 4}}, "gross"),
+        ({"method": "grid", "grid": {"resolution": 4, "no_miss": False}}, "gross"),
         # 16 march steps across the box step over rims (measured 2 .. 26 gross)
         ({"method": "march", "march": {"steps": 16}}, "gross"),
     ],

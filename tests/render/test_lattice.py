@@ -46,6 +46,7 @@ def test_a_vertex_moving_a_little_keeps_every_cell(renderer):
     same world origin, and the corners of bricks the move does not reach are bit-identical."""
     doc = copy.deepcopy(MINIMAL)
     del doc["field"]["noise"]
+    doc["render"] = {"grid": {"resolution": 160}}  # a fine lattice: many bricks out of reach
     a = Scene.model_validate(doc)
     prep_a, grid_a = renderer.prepare_grid(a)
     cell = grid_a.lattice.cell

@@ -65,8 +65,9 @@ def references():
         {"method": "grid", "grid": {"resolution": 40, "no_miss": True}},
         {"method": "grid", "grid": {"resolution": 160, "no_miss": True}},
         {"method": "segment"},
+        {},  # the defaults: no-miss, the resolution from the image
     ],
-    ids=["no_miss-40", "no_miss-160", "segment"],
+    ids=["no_miss-40", "no_miss-160", "segment", "default"],
 )
 def test_sub_cell_features_have_no_gross_pixel(renderer, references, name, render):
     ref = references[name]
@@ -77,12 +78,12 @@ def test_sub_cell_features_have_no_gross_pixel(renderer, references, name, rende
     assert c.depth_max < 2e-4, c
 
 
-def test_the_default_grid_misses_them(renderer, references):
-    """What the two modes are for: at 40 cells the default grid loses some of these pixels,
-    so the test above can fail."""
+def test_the_plain_grid_misses_them(renderer, references):
+    """What the no-miss mode is for: at 40 cells the interpolant alone loses some of these
+    pixels, so the test above can fail."""
     gross = {}
     for name in CASES:
-        scene = _scene(name, grid={"resolution": 40})
+        scene = _scene(name, grid={"resolution": 40, "no_miss": False})
         gross[name] = compare(renderer.render(scene), references[name], scene_size(scene)).gross
     assert sum(gross.values()) > 0, gross
 

@@ -28,8 +28,10 @@ def scene(**changes) -> Scene:
 @pytest.fixture
 def fresh(renderer):
     renderer._prepared.clear()
+    renderer._bounds.clear()
     yield renderer
     renderer._prepared.clear()
+    renderer._bounds.clear()
 
 
 @pytest.mark.parametrize("method", ["grid", "march", "segment"])
@@ -58,7 +60,7 @@ def test_a_new_camera_reuses_the_prepared_field_and_draws_the_same(fresh, method
         {"field.threshold": 0.31},
         {"field.noise": None},
         {"render.grid": {"resolution": 80}},
-        {"render.grid": {"no_miss": True}},
+        {"render.grid": {"no_miss": False}},
         {"render.tail_cutoff": 1e-6},
     ],
     ids=["vertex", "radius", "threshold", "noise", "resolution", "no_miss", "tail_cutoff"],
@@ -79,8 +81,8 @@ def test_the_cache_is_bounded_and_least_recently_used_goes_first(fresh, monkeypa
     assert fresh.render(s1).stats["grid_cached"]
     assert not fresh.render(s2).stats["grid_cached"]
     monkeypatch.setattr(fresh, "prepared_bytes", 1)  # over the byte bound: only the newest
-    fresh.render(s3)
-    assert list(fresh._prepared) == [engine.prepared_key(s3)]
+    f3 = fresh.render(s3)
+    assert list(fresh._prepared) == [engine.prepared_key(s3, f3.stats["resolution"])]
     monkeypatch.setattr(fresh, "prepared_entries", 0)  # off
     fresh._prepared.clear()
     fresh.render(s1)
