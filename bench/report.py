@@ -3,9 +3,11 @@
 Every case of the suite (``bench/scenes/suite.py``) is rendered with every *family* of settings
 in :data:`FAMILIES`, each a line of settings from cheap to fine with the same number of points
 (6; a method without a knob is one point): plain marching at 6 ``render.march.steps``, the
-grid at 6 ``render.grid.resolution`` with ``refine_iters`` 8 (the default) and again with 0,
-and, once the scene model has them, segment tracing (``render.method = "segment"``) and the
-grid with ``render.grid.no_miss``. A family whose field is not in the scene model at run time
+grid without ``render.grid.no_miss`` at 6 ``render.grid.resolution`` with ``refine_iters`` 8
+(the default) and again with 0, and, once the scene model has them, segment tracing
+(``render.method = "segment"``), the grid with ``render.grid.no_miss`` at the 6 resolutions,
+and the defaults (a render object that says nothing but the method: the no-miss grid at the
+resolution the image footprint gives). A family whose field is not in the scene model at run time
 is left out (and named in the report), so the report runs before and after they land. Each image
 is compared with the float64 reference (``render_reference``) in FIELD.md section 8's terms:
 
@@ -37,8 +39,9 @@ Two more sections:
   coverage flips between consecutive frames where the reference's does not, and the temporal
   depth noise, the p99 over the pixels every frame and the reference cover of ``|dZ -
   dZ_ref|`` between consecutive frames over the size (mean over frame pairs, and the max);
-* film: the headline cases (``suite.film_cases``) measured at 1280x720 with the default grid,
-  march at 160 and 640 steps, and the extra families when present: time, coverage, depth p99
+* film: the headline cases (``suite.film_cases``) measured at 1280x720 with the grid at 160
+  cells, march at 160 and 640 steps, and the extra families when present (the defaults among
+  them): time, coverage, depth p99
   and max, gross pixels. On by default in the full report (a few minutes); the smoke run does
   it at 96x54.
 
@@ -89,8 +92,7 @@ BAR_GROSS = 0
 GROSS_DEPTH = 1e-3
 #: the image the speedup is extrapolated to
 FILM = (1280, 720)
-#: the settings the renderer uses when a document says nothing
-DEFAULT_GRID = {"resolution": 160, "refine_iters": 8}
+#: march's steps when a document says nothing
 DEFAULT_MARCH_STEPS = 640
 #: the smoke run's film size
 SMOKE_FILM = (96, 54)
@@ -194,14 +196,16 @@ STEPS = (20, 40, 80, 160, 640, 2560)
 FAMILIES = [
     Family("march", {"method": "march"}, "march.steps", STEPS, smoke=(80, 320),
            flicker=(80, 640), film=(160, 640)),
-    Family("grid", {"method": "grid", "refine_iters": 8}, "grid.resolution", RESOLUTIONS,
-           smoke=(40, 160), flicker=(40, 160), film=(160,)),
-    Family("grid refine=0", {"method": "grid", "refine_iters": 0}, "grid.resolution",
-           RESOLUTIONS, smoke=(40, 160), flicker=(160,)),
+    Family("grid", {"method": "grid", "refine_iters": 8, "grid": {"no_miss": False}},
+           "grid.resolution", RESOLUTIONS, smoke=(40, 160), flicker=(40, 160), film=(160,)),
+    Family("grid refine=0", {"method": "grid", "refine_iters": 0, "grid": {"no_miss": False}},
+           "grid.resolution", RESOLUTIONS, smoke=(40, 160), flicker=(160,)),
     Family("segment", {"method": "segment"}, requires="RenderSettings.segment"),
     Family("grid no_miss", {"method": "grid", "refine_iters": 8, "grid": {"no_miss": True}},
            "grid.resolution", RESOLUTIONS, smoke=(40, 160), flicker=(40, 160), film=(160,),
            requires="GridSettings.no_miss"),
+    # what a document without a render object gets: the resolution from the image footprint
+    Family("default", {"method": "grid"}, requires="GridSettings.cell_pixels"),
 ]
 
 
@@ -216,15 +220,14 @@ def sweep(smoke: bool) -> list[list[Setting]]:
 
 
 def default_labels() -> set[str]:
-    """The labels of the settings a document without a render object gets (grid and march)."""
+    """The labels of the settings a document without a render object gets (the default
+    family) and of march's default steps."""
     out = set()
     for f in families():
         for s in f.settings("values"):
             r = s.render_doc
             if r == {"method": "march", "march": {"steps": DEFAULT_MARCH_STEPS}} or r == {
-                "method": "grid",
-                "grid": {"resolution": DEFAULT_GRID["resolution"]},
-                "refine_iters": DEFAULT_GRID["refine_iters"],
+                "method": "grid"
             }:
                 out.add(s.label)
     return out
