@@ -205,6 +205,15 @@ MUTANTS: list[Mutant] = [
         "its bricks loses the surface in them",
     ),
     Mutant(
+        name="block-halves-swapped",
+        file="kernels/im_grid.cl",
+        original="float qn = ((c & 1) ? n1.x : n0.x)",
+        replacement="float qn = ((c & 1) ? n0.x : n1.x)",
+        tests=("tests/kernels/test_bounds.py::test_block_bounds_hold_every_sample_of_each_cell",),
+        why="im_block_cell_bounds: a cell bounded by its neighbour's nearest distances along x "
+        "can rule out a crossing it holds, so the no-miss test drops a maybe cell",
+    ),
+    Mutant(
         name="newton-unconfirmed",
         file="kernels/im_trace.cl",
         original="    if ((ga > 0.0f) != before || (gb > 0.0f) == before)\n        return -1.0f;\n",

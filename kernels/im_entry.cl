@@ -265,7 +265,8 @@ inline float im_enter_side(const im_field_t *fld, im_ray_t r, float t, int side,
 /* The no-miss mode's test, one work-item per 2x2x2 block of cells of the kept bricks: a cell
  * that is not alive but whose conservative bound on F admits a crossing (im_classify == 2)
  * gets its "maybe" bit. The block's own bound is tried first: where it already rules a
- * crossing out, so do its cells' (each cell's box lies in the block's), and none is tested. */
+ * crossing out, so do its cells' (each cell's box lies in the block's), and none is tested;
+ * otherwise one more pass over the bin bounds all eight cells (im_block_cell_bounds). */
 __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const int n,
                              const float cell, const int bin_bricks, const float nlo,
                              const float nhi, __global uint *masks)
@@ -277,25 +278,27 @@ __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const i
     int k = gid / blocks, bi = gid % blocks;
     __global uint *m = masks + (size_t)k * IM_MASK_SETS * IM_MASK_WORDS;
     int3 bl = 2 * (int3)(bi % H, (bi / H) % H, bi / (H * H));
-    int todo[8], count = 0;
+    int todo = 0; /* bit q: cell q of the block is not alive (alive: the interpolant has it) */
     for (int q = 0; q < 8; ++q) {
         int3 lc = bl + (int3)(q & 1, (q >> 1) & 1, (q >> 2) & 1);
         int li = (lc.z * IM_BRICK + lc.y) * IM_BRICK + lc.x;
-        if (!((m[li >> 5] >> (li & 31)) & 1u)) /* alive: the interpolant has its crossing */
-            todo[count++] = li;
+        if (!((m[li >> 5] >> (li & 31)) & 1u))
+            todo |= 1 << q;
     }
-    if (count == 0) return;
+    if (todo == 0) return;
     int4 b = bricks[k];
     int bin = im_box_bin(&fld, b.xyz, bin_bricks);
     float3 blo = convert_float3(b.xyz * IM_BRICK + bl) * cell;
     if (im_classify(im_box_bounds(&fld, bin, blo, blo + 2.0f * cell), nlo, nhi, threshold) != 2)
         return;
-    for (int j = 0; j < count; ++j) {
-        int li = todo[j];
-        int3 lc = (int3)(li % IM_BRICK, (li / IM_BRICK) % IM_BRICK, li / (IM_BRICK * IM_BRICK));
-        float3 lo = convert_float3(b.xyz * IM_BRICK + lc) * cell;
-        if (im_classify(im_box_bounds(&fld, bin, lo, lo + cell), nlo, nhi, threshold) == 2)
-            atomic_or(&m[2 * IM_MASK_WORDS + (li >> 5)], 1u << (li & 31));
+    float lo[8], hi[8];
+    im_block_cell_bounds(&fld, bin, blo, cell, lo, hi);
+    for (int q = 0; q < 8; ++q) {
+        if (!((todo >> q) & 1) || im_classify((float2)(lo[q], hi[q]), nlo, nhi, threshold) != 2)
+            continue;
+        int3 lc = bl + (int3)(q & 1, (q >> 1) & 1, (q >> 2) & 1);
+        int li = (lc.z * IM_BRICK + lc.y) * IM_BRICK + lc.x;
+        atomic_or(&m[2 * IM_MASK_WORDS + (li >> 5)], 1u << (li & 31));
     }
 }
 

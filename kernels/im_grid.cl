@@ -30,6 +30,43 @@ inline float2 im_box_bounds(const im_field_t *fld, int bin, float3 blo, float3 b
     return (float2)(lo, hi);
 }
 
+/* Bounds (lo[c], hi[c]) of D over each cell of the 2x2x2 block of cells of edge `cell` from
+ * blo, c the cell's offset bits (x first), in one pass over the bin: a term's nearest and
+ * farthest squared distances to a box are sums over the axes, and per axis the block has two
+ * halves, so two pairs per axis give all eight cells. A term that reaches no point of the
+ * block is skipped at once. */
+inline void im_block_cell_bounds(const im_field_t *fld, int bin, float3 blo, float cell,
+                                 float *lo, float *hi)
+{
+    for (int c = 0; c < 8; ++c) lo[c] = hi[c] = 0.0f;
+    float3 mid = blo + cell, bhi = blo + 2.0f * cell;
+    int end = fld->bin_start[bin + 1];
+    for (int i = fld->bin_start[bin]; i < end; ++i) {
+        float4 v = fld->vtx[i];
+        float2 sq = fld->vsq[i];
+        float3 n0 = fmax(fmax(blo - v.xyz, v.xyz - mid), (float3)(0.0f));
+        float3 n1 = fmax(fmax(mid - v.xyz, v.xyz - bhi), (float3)(0.0f));
+        float3 f0 = fmax(fabs(v.xyz - blo), fabs(v.xyz - mid));
+        float3 f1 = fmax(fabs(v.xyz - mid), fabs(v.xyz - bhi));
+        n0 *= n0; n1 *= n1; f0 *= f0; f1 *= f1;
+        float3 nb = fmin(n0, n1);
+        if ((nb.x + nb.y + nb.z) * v.w >= sq.y)
+            continue;
+        for (int c = 0; c < 8; ++c) {
+            float qn = ((c & 1) ? n1.x : n0.x) + ((c & 2) ? n1.y : n0.y) + ((c & 4) ? n1.z : n0.z);
+            float qf = ((c & 1) ? f1.x : f0.x) + ((c & 2) ? f1.y : f0.y) + ((c & 4) ? f1.z : f0.z);
+            qn *= v.w;
+            qf *= v.w;
+            if (qn >= sq.y)
+                continue;
+            float kn = im_k(qn, fld->sharpness);
+            float kf = qf < sq.y ? im_k(qf, fld->sharpness) : 0.0f;
+            if (sq.x >= 0.0f) { hi[c] += sq.x * kn; lo[c] += sq.x * kf; }
+            else              { hi[c] += sq.x * kf; lo[c] += sq.x * kn; }
+        }
+    }
+}
+
 /* F = D * N with N in [nlo, nhi]: the front's verdict on one brick.
  * 0: F < T everywhere (closed); 1: F > T everywhere (interior, nothing stored);
  * 2: the surface may cross it. A relative slack of 1e-4 absorbs float32 rounding. */

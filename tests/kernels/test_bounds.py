@@ -38,6 +38,24 @@ __kernel void t_bounds(IM_FIELD_ARGS, __global const float4 *blo, __global const
 }
 """
 
+BLOCK_SRC = r"""
+#include "im_entry.cl"
+__kernel void t_block(IM_FIELD_ARGS, __global const float4 *blo, __global const int *bins,
+                      const int n, __global float2 *out)
+{
+    int k = get_global_id(0);
+    if (k >= n) return;
+    IM_FIELD_FILL(fld);
+    float cell = blo[k].w, lo[8], hi[8];
+    im_block_cell_bounds(&fld, bins[k], blo[k].xyz, cell, lo, hi);
+    for (int c = 0; c < 8; ++c) {
+        float3 o = blo[k].xyz + (float3)(c & 1, (c >> 1) & 1, (c >> 2) & 1) * cell;
+        out[16 * k + c] = (float2)(lo[c], hi[c]);
+        out[16 * k + 8 + c] = im_box_bounds(&fld, bins[k], o, o + cell);
+    }
+}
+"""
+
 #: float32 slack of the D bound: relative to the terms' scale A, absolute (of S + T)
 TOL_REL = 1e-5
 TOL_ABS = 1e-6
@@ -303,6 +321,52 @@ def test_box_bounds_and_classify_hold_every_sample(renderer, name):
     # the boxes exercise both sides of the test, and the bounds are not vacuous
     assert np.any(cls == 2) and np.any(cls != 2), np.bincount(cls, minlength=3)
     assert np.all(np.isfinite(bounds))
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_block_bounds_hold_every_sample_of_each_cell(renderer, name):
+    """im_block_cell_bounds (the no-miss test's one pass for the 8 cells of a 2x2x2 block)
+    holds D over each of its cells, as im_box_bounds does over a box (same samples, same
+    slack), and is as tight: within that slack of im_box_bounds of the cell's box."""
+    scene = SCENES[name]()
+    T = scene.field.threshold
+    prep = P.prepare_field(scene)
+    bins = P.build_bins(prep, P.make_lattice(prep.box_hi, 16, 1))
+    rng = np.random.default_rng(zlib.crc32(b"block" + name.encode()))
+    boxes = random_boxes(rng, prep, bins, BOXES // 4)
+    # blocks of two cells a side at the random boxes' corners, inside the same bins
+    cell = (np.min(boxes[:, 1] - boxes[:, 0], axis=1) / 2).astype(np.float32)
+    blo = np.zeros((boxes.shape[0], 4), np.float32)
+    blo[:, :3], blo[:, 3] = boxes[:, 0], cell
+    spec = KernelSpec.for_scene(scene)
+    prg = cl.Program(renderer.ctx, BLOCK_SRC).build(
+        options=[*spec.defines(), f"-I{kernel_dir()}"]
+    )
+    n = blo.shape[0]
+    out = np.empty((n, 16, 2), np.float32)
+    ob = renderer.dev.out(out.nbytes)
+    prg.t_block(renderer.queue, (n,), None, *field_args(renderer.dev, scene, spec, prep, bins),
+                renderer.dev.buf(blo), renderer.dev.buf(box_bins(bins, boxes)), np.int32(n), ob)
+    cl.enqueue_copy(renderer.queue, out, ob)
+    block = out[:, :8].reshape(-1, 2).astype(np.float64)
+    single = out[:, 8:].reshape(-1, 2).astype(np.float64)
+    bits = np.array([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], np.float32)
+    lo = blo[:, None, :3] + bits[None] * cell[:, None, None]
+    cells = np.stack([lo, lo + cell[:, None, None]], axis=2).reshape(-1, 2, 3)
+    pts = box_samples(rng, prep, cells)
+    m = pts.shape[1]
+    seen = as_the_kernel_sees_it(scene, prep)
+    plain = seen.model_copy(update={"field": seen.field.model_copy(update={"noise": None})})
+    d = field_value(pts.reshape(-1, 3) + prep.origin, plain).reshape(-1, m)
+    a, s_ = term_scales(prep, scene, cells)
+    tol = TOL_REL * a + TOL_ABS * (s_ + T)
+    bad = np.nonzero((d.max(1) - block[:, 1] > tol) | (block[:, 0] - d.min(1) > tol))[0]
+    assert bad.size == 0, (f"{bad.size} of {len(cells)} cells do not hold D; first: "
+                           f"{cells[bad[0]].tolist()}, [lo, hi] = {block[bad[0]].tolist()}, "
+                           f"samples in [{d[bad[0]].min()}, {d[bad[0]].max()}]")
+    loose = np.nonzero(np.abs(block - single).max(1) > tol)[0]
+    assert loose.size <= len(cells) // 100, (loose.size, block[loose[:3]], single[loose[:3]])
+    assert np.all(np.isfinite(block)) and np.mean(np.abs(block).max(1) > 0) > 0.5
 
 
 def single_vertex_bounds(renderer, falloff: str, threshold: float, box: np.ndarray):
