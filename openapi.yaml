@@ -2002,13 +2002,19 @@ components:
           title: Substeps
           type: integer
         no_miss:
-          default: true
+          anyOf:
+          - type: boolean
+          - const: auto
+            type: string
+          default: auto
           description: 'trace the cells whose corners agree but whose conservative bound on F admits a
             crossing (''maybe'' cells: sub-cell features, grazing rims) on the true field with Lipschitz-safe
             steps (segment tracing), so no crossing wider than the smallest step is missed (false: only
-            the corners'' interpolant, faster where sub-cell features do not matter, and it misses them)'
+            the corners'' interpolant, faster where sub-cell features do not matter, and it misses them).
+            ''auto'': on, except for inverse_square with more than 16 vertices, where every vertex reaches
+            every point and each safe step''s bounds sum them all (15x the interpolant''s render time
+            at 50 vertices, 37x at 1,000)'
           title: No Miss
-          type: boolean
         front:
           default: octree
           description: 'how bricks are found: ''octree'' descends from the whole box through boxes whose
@@ -2825,7 +2831,7 @@ components:
             resolution: auto
             cell_pixels: 4.0
             substeps: 4
-            no_miss: true
+            no_miss: auto
             front: octree
         march:
           $ref: '#/components/schemas/MarchSettings'
@@ -2904,7 +2910,7 @@ components:
             grid:
               cell_pixels: 4.0
               front: octree
-              no_miss: true
+              no_miss: auto
               resolution: auto
               substeps: 4
             march:

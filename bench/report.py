@@ -6,10 +6,11 @@ in :data:`FAMILIES`, each a line of settings from cheap to fine with the same nu
 grid without ``render.grid.no_miss`` at 6 ``render.grid.resolution`` with ``refine_iters`` 8
 (the default) and again with 0, and, once the scene model has them, segment tracing
 (``render.method = "segment"``), the grid with ``render.grid.no_miss`` at the 6 resolutions,
-and the defaults (a render object that says nothing but the method: the no-miss grid at the
-resolution the image footprint gives). A family whose field is not in the scene model at run time
-is left out (and named in the report), so the report runs before and after they land. Each image
-is compared with the float64 reference (``render_reference``) in FIELD.md section 8's terms:
+and the defaults (a render object that says nothing but the method: the grid at the
+resolution the image footprint gives, no-miss unless it is an inverse_square cloud). A family
+whose field is not in the scene model at run time is left out (and named in the report), so
+the report runs before and after they land. Each image is compared with the float64
+reference (``render_reference``) in FIELD.md section 8's terms:
 
 * coverage disagreement: the share of pixels where hit and miss differ, split into misses
   (the reference hits, the render does not) and false hits;
@@ -204,7 +205,8 @@ FAMILIES = [
     Family("grid no_miss", {"method": "grid", "refine_iters": 8, "grid": {"no_miss": True}},
            "grid.resolution", RESOLUTIONS, smoke=(40, 160), flicker=(40, 160), film=(160,),
            requires="GridSettings.no_miss"),
-    # what a document without a render object gets: the resolution from the image footprint
+    # what a document without a render object gets: the resolution from the image footprint,
+    # grid.no_miss 'auto'
     Family("default", {"method": "grid"}, requires="GridSettings.cell_pixels"),
 ]
 

@@ -172,6 +172,8 @@ class Renderer:
         self.dev.forget_events()  # those of a cancelled frame, or of prepare_grid
         stats: FrameStats = {"device": self.dev.name, "method": scene.render.method}
         spec = KernelSpec.for_scene(scene)
+        if spec.method == "grid":
+            stats["no_miss"] = spec.no_miss
         n_before = len(self.dev.programs)
         built = self.dev.programs.get(spec)
         stats["program_cached"] = len(self.dev.programs) == n_before

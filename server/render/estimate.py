@@ -113,6 +113,7 @@ class FrameStats(TypedDict, total=False):
 
     device: str  #: 'platform: device'
     method: str  #: grid, march or segment
+    no_miss: bool  #: grid: the no-miss mode ran (grid.no_miss, 'auto' resolved: Scene.no_miss)
     kernel_spec: str  #: the -D defines of the program, comma-separated
     program_cached: bool  #: the program was built by an earlier frame
     grid_cached: bool  #: stages 1-3 came from the prepared-field cache

@@ -251,13 +251,15 @@ class GridSettings(_Model):
         description="no effect: the grid finds the exact first root of the trilinear "
         "interpolant in each cell it crosses (accepted so that older documents still validate)",
     )
-    no_miss: bool = Field(
-        default=True,
+    no_miss: bool | Literal["auto"] = Field(
+        default="auto",
         description="trace the cells whose corners agree but whose conservative bound on F "
         "admits a crossing ('maybe' cells: sub-cell features, grazing rims) on the true field "
         "with Lipschitz-safe steps (segment tracing), so no crossing wider than the smallest "
         "step is missed (false: only the corners' interpolant, faster where sub-cell features "
-        "do not matter, and it misses them)",
+        "do not matter, and it misses them). 'auto': on, except for inverse_square with more "
+        "than 16 vertices, where every vertex reaches every point and each safe step's bounds "
+        "sum them all (15x the interpolant's render time at 50 vertices, 37x at 1,000)",
     )
     front: Literal["octree", "vertex"] = Field(
         default="octree",
@@ -269,6 +271,8 @@ class GridSettings(_Model):
 
     #: the rungs resolution 'auto' chooses from (the report's sweep measures each)
     AUTO_RESOLUTIONS: ClassVar[tuple[int, ...]] = (20, 40, 80, 160)
+    #: no_miss 'auto': inverse_square scenes of more vertices than this go without
+    NO_MISS_INVERSE_SQUARE_VERTICES: ClassVar[int] = 16
 
     @property
     def resolution_bound(self) -> int:
@@ -349,3 +353,17 @@ class Scene(_Model):
     field: FieldSpec
     camera: Camera
     render: RenderSettings = RenderSettings()
+
+    @property
+    def no_miss(self) -> bool:
+        """Whether the grid method runs in the no-miss mode (``grid.no_miss``, 'auto' resolved
+        for this scene's falloff and vertex count); False for the other methods."""
+        if self.render.method != "grid":
+            return False
+        setting = self.render.grid.no_miss
+        if setting != "auto":
+            return setting
+        return not (
+            self.field.falloff is Falloff.inverse_square
+            and len(self.mesh.vertices) > GridSettings.NO_MISS_INVERSE_SQUARE_VERTICES
+        )

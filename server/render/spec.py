@@ -64,7 +64,7 @@ class KernelSpec:
             falloff=scene.field.falloff,
             noise=scene.field.noise is not None and scene.field.noise.amplitude > 0,
             method=scene.render.method,
-            no_miss=scene.render.method == "grid" and scene.render.grid.no_miss,
+            no_miss=scene.no_miss,
             normals=Channel.N in ch,
             positions=Channel.P in ch,
             distance=Channel.T in ch,

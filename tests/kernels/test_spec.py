@@ -44,6 +44,21 @@ def test_spec_from_scene():
     assert not KernelSpec.for_scene(flat).noise
 
 
+def test_no_miss_auto_is_on_except_for_inverse_square_clouds():
+    def spec(falloff: str, n: int, **grid) -> KernelSpec:
+        verts = [[0.1 * i, 0.0, 0.0] for i in range(n)]
+        doc = {**DOC, "mesh": {**DOC["mesh"], "vertices": verts, "radius": 0.5},
+               "field": {**DOC["field"], "falloff": falloff}, "render": {"grid": grid}}
+        return KernelSpec.for_scene(Scene.model_validate(doc))
+
+    assert spec("soft", 1000).no_miss and spec("blinn", 1000).no_miss
+    assert spec("inverse_square", 16).no_miss and not spec("inverse_square", 17).no_miss
+    assert spec("inverse_square", 1000, no_miss=True).no_miss
+    assert not spec("soft", 3, no_miss=False).no_miss
+    march = Scene.model_validate({**DOC, "render": {"method": "march"}})
+    assert not march.no_miss and not KernelSpec.for_scene(march).no_miss
+
+
 def test_unused_noise_and_channels_are_absent(renderer):
     bare = renderer.programs.get(KernelSpec(falloff=Falloff.soft, noise=False, method="grid"))
     full = renderer.programs.get(
