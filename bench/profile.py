@@ -48,7 +48,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("scene", type=Path)
     ap.add_argument("--method", choices=["grid", "march", "segment"])
-    ap.add_argument("--no-miss", action="store_true", help="grid: the no-miss mode")
+    ap.add_argument("--no-miss", action=argparse.BooleanOptionalAction, default=None,
+                    help="grid: the no-miss mode (--no-no-miss: the interpolant alone; default: "
+                    "the scene's, on unless it says otherwise)")
     ap.add_argument("--resolution", type=int)
     ap.add_argument("--width", type=int)
     ap.add_argument("--height", type=int)
@@ -59,10 +61,10 @@ def main() -> None:
     render["channels"] = sorted(set(render.get("channels", [])) | {"cost"})
     if args.method:
         render["method"] = args.method
-    if args.no_miss or args.resolution:
+    if args.no_miss is not None or args.resolution:
         grid = render.setdefault("grid", {})
-        if args.no_miss:
-            grid["no_miss"] = True
+        if args.no_miss is not None:
+            grid["no_miss"] = args.no_miss
         if args.resolution:
             grid["resolution"] = args.resolution
     for key in ("width", "height"):

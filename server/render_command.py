@@ -55,13 +55,15 @@ def render_command(
     ] = None,
     method: Annotated[str | None, typer.Option(help="grid, march or segment")] = None,
     resolution: Annotated[
-        int | None, typer.Option(help="grid cells along the longest axis")
+        int | None,
+        typer.Option(help="grid cells along the longest axis (default: from the image footprint)"),
     ] = None,
     no_miss: Annotated[
         bool | None,
         typer.Option(
             "--no-miss/--may-miss",
-            help="grid: trace the cells the interpolant cannot rule out on the true field",
+            help="grid: trace the cells the interpolant cannot rule out on the true field "
+            "(the default), or the interpolant alone",
         ),
     ] = None,
     steps: Annotated[int | None, typer.Option(help="march: steps across the longest axis")] = None,
@@ -147,10 +149,13 @@ def render_command(
     typer.echo(f"kernel    {st['kernel_spec']}")
     if scene.render.method == "grid" and "grid_shape" in st:
         frac = st["corners_evaluated"] / max(st["corners_dense"], 1)
+        why = st.get("resolution_from", "set")
+        if why == "footprint":
+            why = f"footprint {st.get('footprint_px', 0):.0f} px"
         typer.echo(
-            f"grid      {st['grid_shape']} cells, {st['bricks_alive']} alive bricks of "
-            f"{st['bricks_dense']}, corners {st['corners_evaluated']} "
-            f"({100 * frac:.1f}% of dense)"
+            f"grid      {st['grid_shape']} cells (resolution {st.get('resolution')}: {why}), "
+            f"{st['bricks_alive']} alive bricks of {st['bricks_dense']}, corners "
+            f"{st['corners_evaluated']} ({100 * frac:.1f}% of dense)"
         )
     cover = float(frame.channels["A"].mean())
     typer.echo(f"coverage  {100 * cover:.2f}% of pixels")
