@@ -221,7 +221,9 @@ def bench_scene(renderer: Renderer, name: str, doc: dict, args) -> dict:
                       **probe},
         "timing": {"warmup_runs": 1, "repeat": repeat},
         "grid": {
-            "resolution": grid_scene.render.grid.resolution,
+            "resolution": gframe.stats.get("resolution"),
+            "resolution_setting": grid_scene.render.grid.resolution,
+            "no_miss": gframe.stats.get("no_miss"),
             "refine_iters": grid_scene.render.refine_iters,
             "warmup_s": gwarm,
             **gt,
