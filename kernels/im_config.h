@@ -113,10 +113,14 @@
 #define IM_NO_MISS_MAX_STEPS 1024
 
 /* The grid's polish on the true field (Newton, regula falsi) stops once its bracket is this many
- * cells long: at the coarsest grid "auto" picks (20 cells) about 5e-7 of the box, near float32's
- * resolution of t, so a coarse grid's depth is as exact as a fine one's (Newton converges
- * quadratically: a step or so more per hit). */
+ * cells long, or IM_T_ULPS float32 steps of t where that is more (im_t_tol): at the coarsest
+ * grid "auto" picks (20 cells) about 5e-7 of the box, so a coarse grid's depth is as exact as
+ * a fine one's; in practice t's resolution is the bound at every resolution. */
 #define IM_REFINE_TOL 1e-5f
+
+/* The least tolerance of a polish in t, in float32 steps of t (FLT_EPSILON |t|): Newton's
+ * confirming bracket is +-tol/2 around its root, which must not round to one point. */
+#define IM_T_ULPS 8.0f
 
 /* The singular floor of inverse_square: k(q) = 1 / max(q, IM_Q_FLOOR) (FIELD.md). */
 #define IM_Q_FLOOR 1e-12f

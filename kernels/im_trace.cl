@@ -18,6 +18,14 @@ inline float im_trilerp(const float c[8], float3 u)
     return mix(mix(x00, x10, u.y), mix(x01, x11, u.y), u.z);
 }
 
+/* A polish's tolerance in t: what the caller asks, but at least IM_T_ULPS float32 steps of t
+ * (a bracket narrower than t's resolution rounds to one point: it shows no sign change, and a
+ * loop waiting for it to shrink runs to its last iteration). */
+inline float im_t_tol(float tol, float t)
+{
+    return fmax(tol, IM_T_ULPS * FLT_EPSILON * fabs(t));
+}
+
 /* Illinois regula falsi on the true field inside [a, b] where ga and gb differ in sign, until
  * the bracket is shorter than tol. Keeps the bracket, so it never leaves the interval found.
  * Safeguarded: a step that did not halve the bracket is followed by a bisection, so a field
@@ -70,6 +78,7 @@ inline float im_g_slope(const im_field_t *fld, im_ray_t r, float t, float3 *grad
 inline float im_bracket_newton(const im_field_t *fld, im_ray_t r, float a, float b, float ga,
                                float gb, int iters, float tol, float4 *gn, int *cost)
 {
+    tol = im_t_tol(tol, b);
     float denom = gb - ga;
     float x = denom != 0.0f ? (a * gb - b * ga) / denom : 0.5f * (a + b);
     if (!(x > a && x < b)) x = 0.5f * (a + b);
@@ -147,6 +156,7 @@ inline float im_newton_root(const im_field_t *fld, im_ray_t r, float t, float gt
 inline float im_refine_true(const im_field_t *fld, im_ray_t r, float t, int before, float step,
                             float t_min, int iters, float tol, float4 *gn, int *cost)
 {
+    tol = im_t_tol(tol, t);
     float st;
     float3 grad;
     float gt = im_g_slope(fld, r, t, &grad, &st);

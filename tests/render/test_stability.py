@@ -37,8 +37,8 @@ SUITE_PATH = Path(__file__).resolve().parents[2] / "bench" / "scenes" / "suite.p
 DEPTH_MAX = 5e-4
 #: the methods, as render settings
 METHODS = {
-    "grid": {"method": "grid"},
-    "no_miss": {"method": "grid", "grid": {"no_miss": True}},
+    "grid": {"method": "grid", "grid": {"no_miss": False, "resolution": 160}},
+    "no_miss": {"method": "grid"},  # the defaults: no-miss, the resolution from the image
     "march": {"method": "march"},
     "segment": {"method": "segment"},
 }
@@ -137,9 +137,10 @@ def test_copy_errors_within_twice_the_originals(renderer, name, base, method):
     one_pixel = 1.0 / (SIZE[0] * SIZE[1])
     assert c.coverage_disagree <= 2 * b.coverage_disagree + one_pixel, (c, b)
     assert c.depth_p99 <= 2 * b.depth_p99 + 1e-6, (c, b)
-    # the root polish stops at 1e-3 of a cell, ~4e-6 of the size at 160 cells: the largest
-    # error of one pixel moves within that whatever the float32 rounding of the copy
-    assert c.depth_max <= 2 * b.depth_max + 5e-6, (c, b)
+    # the root polish stops within 8 float32 steps of t (im_t_tol), and where F's float32
+    # rounding differs in the copy the largest error of one pixel moves by more: measured
+    # 8.7e-6 of the size on the 1e-4 copy (its original: 1.5e-6), still 100x under the bar
+    assert c.depth_max <= 2 * b.depth_max + 1e-5, (c, b)
     assert c.normal_p99_deg <= 2 * b.normal_p99_deg + 1e-3, (c, b)
     assert c.gross <= 2 * b.gross
     assert off <= 2 * b_off
