@@ -66,7 +66,7 @@ RANDOM = 24
 
 CAMERA = {"position": [0, 0, 5], "look_at": [0, 0, 0], "fov_y_deg": 40, "width": 8, "height": 8}
 
-_kernels: dict[tuple[int, KernelSpec], cl.Kernel] = {}
+_kernels: dict[tuple[int, KernelSpec, str], cl.Kernel] = {}
 
 
 def make_scene(
@@ -151,12 +151,23 @@ SCENES = {
 }
 
 
-def bounds_kernel(renderer, spec: KernelSpec) -> cl.Kernel:
-    key = (id(renderer.ctx), spec)
+def bounds_kernel(renderer, spec: KernelSpec, src: str = SRC, name: str = "t_bounds"):
+    """The test kernel ``name`` of ``src`` built for ``spec``, once per context."""
+    key = (id(renderer.ctx), spec, name)
     if key not in _kernels:
-        prg = cl.Program(renderer.ctx, SRC).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
-        _kernels[key] = cl.Kernel(prg, "t_bounds")
+        prg = cl.Program(renderer.ctx, src).build(options=[*spec.defines(), f"-I{kernel_dir()}"])
+        _kernels[key] = cl.Kernel(prg, name)
     return _kernels[key]
+
+
+def sampled_field(scene: Scene, prep: P.FieldPrep, pts: np.ndarray, noise: bool) -> np.ndarray:
+    """float64 values at local points ``pts`` (n, m, 3) of the scene as the kernels see it:
+    F, or with ``noise`` false the density D (the field without its noise)."""
+    n, m, _ = pts.shape
+    seen = as_the_kernel_sees_it(scene, prep)
+    if not noise:
+        seen = seen.model_copy(update={"field": seen.field.model_copy(update={"noise": None})})
+    return field_value(pts.reshape(-1, 3) + prep.origin, seen).reshape(n, m)
 
 
 def as_the_kernel_sees_it(scene: Scene, prep: P.FieldPrep) -> Scene:
@@ -289,13 +300,9 @@ def test_box_bounds_and_classify_hold_every_sample(renderer, name):
     boxes = random_boxes(rng, prep, bins, BOXES)
     bounds, cls = run_bounds(renderer, scene, prep, bins, boxes)
     pts = box_samples(rng, prep, boxes)
-    n, m, _ = pts.shape
-    world = pts.reshape(-1, 3) + prep.origin
-    seen = as_the_kernel_sees_it(scene, prep)
-    # the density D: the field without its noise
-    plain = seen.model_copy(update={"field": seen.field.model_copy(update={"noise": None})})
-    d = field_value(world, plain).reshape(n, m)
-    f = field_value(world, seen).reshape(n, m) if scene.field.noise is not None else d
+    n = pts.shape[0]
+    d = sampled_field(scene, prep, pts, noise=False)
+    f = sampled_field(scene, prep, pts, noise=True) if scene.field.noise is not None else d
     a, s = term_scales(prep, scene, boxes)
     tol = TOL_REL * a + TOL_ABS * (s + T)
     lo, hi = bounds[:, 0], bounds[:, 1]
@@ -339,25 +346,19 @@ def test_block_bounds_hold_every_sample_of_each_cell(renderer, name):
     blo = np.zeros((boxes.shape[0], 4), np.float32)
     blo[:, :3], blo[:, 3] = boxes[:, 0], cell
     spec = KernelSpec.for_scene(scene)
-    prg = cl.Program(renderer.ctx, BLOCK_SRC).build(
-        options=[*spec.defines(), f"-I{kernel_dir()}"]
-    )
+    kern = bounds_kernel(renderer, spec, BLOCK_SRC, "t_block")
     n = blo.shape[0]
     out = np.empty((n, 16, 2), np.float32)
     ob = renderer.dev.out(out.nbytes)
-    prg.t_block(renderer.queue, (n,), None, *field_args(renderer.dev, scene, spec, prep, bins),
-                renderer.dev.buf(blo), renderer.dev.buf(box_bins(bins, boxes)), np.int32(n), ob)
+    kern(renderer.queue, (n,), None, *field_args(renderer.dev, scene, spec, prep, bins),
+         renderer.dev.buf(blo), renderer.dev.buf(box_bins(bins, boxes)), np.int32(n), ob)
     cl.enqueue_copy(renderer.queue, out, ob)
     block = out[:, :8].reshape(-1, 2).astype(np.float64)
     single = out[:, 8:].reshape(-1, 2).astype(np.float64)
     bits = np.array([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], np.float32)
     lo = blo[:, None, :3] + bits[None] * cell[:, None, None]
     cells = np.stack([lo, lo + cell[:, None, None]], axis=2).reshape(-1, 2, 3)
-    pts = box_samples(rng, prep, cells)
-    m = pts.shape[1]
-    seen = as_the_kernel_sees_it(scene, prep)
-    plain = seen.model_copy(update={"field": seen.field.model_copy(update={"noise": None})})
-    d = field_value(pts.reshape(-1, 3) + prep.origin, plain).reshape(-1, m)
+    d = sampled_field(scene, prep, box_samples(rng, prep, cells), noise=False)
     a, s_ = term_scales(prep, scene, cells)
     tol = TOL_REL * a + TOL_ABS * (s_ + T)
     bad = np.nonzero((d.max(1) - block[:, 1] > tol) | (block[:, 0] - d.min(1) > tol))[0]
