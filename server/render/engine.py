@@ -185,9 +185,7 @@ class Renderer:
         ready = self._prepared.get(key)
         stats["grid_cached"] = ready is not None
         if ready is None:
-            bound_s = stats["field_s"]
             ready = Preparation(self.dev, scene, spec, built, cancel).run(stats, bound, res)
-            stats["field_s"] += bound_s
             self._keep(key, ready)
         else:
             self._prepared.move_to_end(key)

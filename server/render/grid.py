@@ -271,16 +271,17 @@ class Preparation:
     def run(self, stats: Any, bound: P.FieldPrep, resolution: int) -> Prepared:
         """Stages 1-3 from stage 1's ``bound`` (:meth:`field_bound`) on a lattice of
         ``resolution`` cells along its longest axis, timed into ``stats`` (field_s: the
-        lattice and the bins, prep_s; a FrameStats)."""
+        lattice and the bins, added to the bound's time there; prep_s; a FrameStats)."""
         t = time.perf_counter()
+        stats.setdefault("field_s", 0.0)
         if bound.empty:
-            stats.update(field_s=time.perf_counter() - t, prep_s=0.0)
+            stats["prep_s"] = 0.0
             return Prepared(bound, None, None, [], None, 0)
         prep, lat = world_lattice(bound, resolution, BRICK)
         bins = P.build_bins(prep, lat)
         fargs = field_args(self.dev, self.scene, self.spec, prep, bins)
         self.dev.finish()
-        stats["field_s"] = time.perf_counter() - t
+        stats["field_s"] += time.perf_counter() - t
         t = time.perf_counter()
         grid = None
         if self.spec.method == "grid":
