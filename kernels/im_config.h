@@ -125,4 +125,8 @@
 /* The singular floor of inverse_square: k(q) = 1 / max(q, IM_Q_FLOOR) (FIELD.md). */
 #define IM_Q_FLOOR 1e-12f
 
+/* The builtins of the hot loops, inlined where the compiler allows (im_builtins.h);
+ * -DIM_LIBRARY_BUILTINS=1: the OpenCL library's own. */
+#include "im_builtins.h"
+
 #endif
