@@ -13,8 +13,9 @@
  * builtins, which map to its instructions: it keeps them.
  *
  * Only the forms these kernels use are given (dot and all of 3-vectors; fmin and fmax of float,
- * float3 and float4, with a scalar second operand too; clamp of float, of float3 with scalar
- * bounds and of int3): another form fails to compile rather than change meaning. */
+ * float3, float4, float8 and float16, with a scalar second operand too; sqrt of float and of
+ * 4, 8 and 16 lanes; clamp of float, of float3 with scalar bounds and of int3): another form
+ * fails to compile rather than change meaning. */
 #ifndef IM_BUILTINS_H
 #define IM_BUILTINS_H
 
@@ -46,6 +47,10 @@ IM_MINMAX(float3, float3)
 IM_MINMAX(float3, float)
 IM_MINMAX(float4, float4)
 IM_MINMAX(float4, float)
+IM_MINMAX(float8, float8)
+IM_MINMAX(float8, float)
+IM_MINMAX(float16, float16)
+IM_MINMAX(float16, float)
 IM_MINMAX(int, int)
 IM_MINMAX(int3, int3)
 IM_MINMAX(int3, int)
@@ -54,6 +59,16 @@ IM_OVL float im_fabs(float a) { return as_float(as_uint(a) & 0x7fffffffu); }
 IM_OVL float3 im_fabs(float3 a) { return as_float3(as_uint3(a) & 0x7fffffffu); }
 IM_OVL float4 im_fabs(float4 a) { return as_float4(as_uint4(a) & 0x7fffffffu); }
 IM_OVL float im_sqrt(float a) { return __builtin_sqrtf(a); }
+/* per lane (LLVM's SLP vectorizer makes one vector square root of them) */
+#define IM_SQRT_LANES(T, n)                                                                    \
+    IM_OVL T im_sqrt(T a)                                                                      \
+    {                                                                                          \
+        for (int i = 0; i < n; ++i) a[i] = __builtin_sqrtf(a[i]);                              \
+        return a;                                                                              \
+    }
+IM_SQRT_LANES(float4, 4)
+IM_SQRT_LANES(float8, 8)
+IM_SQRT_LANES(float16, 16)
 
 IM_OVL float im_select(float a, float b, int c) { return c ? b : a; }
 IM_OVL float3 im_select(float3 a, float3 b, int3 c) { return c ? b : a; }

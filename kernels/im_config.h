@@ -79,6 +79,16 @@
 #error "IM_BRICK must be in [2, 16]"
 #endif
 #define IM_BRICK_CORNERS ((IM_BRICK + 1) * (IM_BRICK + 1) * (IM_BRICK + 1))
+
+/* Vertices per chunk of a bin (im_types.h): a point's field sums a chunk in IM_LANES-wide
+ * vector arithmetic (the host's prep.LANES pads the bins to match). */
+#ifndef IM_LANES
+#define IM_LANES 8
+#endif
+#if IM_LANES != 4 && IM_LANES != 8 && IM_LANES != 16
+#error "IM_LANES must be 4, 8 or 16"
+#endif
+#define IM_CHUNK_FLOATS (6 * IM_LANES)
 /* Bricks along each edge of a coarse cell: the grid method's occupancy level above the bricks
  * (NanoVDB's HDDA idea), so a ray crosses empty or deep-inside space a coarse cell a step. */
 #ifndef IM_COARSE

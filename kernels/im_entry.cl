@@ -27,12 +27,11 @@
 
 /* The binned field, first in every kernel's argument list. */
 #define IM_FIELD_ARGS                                                                          \
-    __global const int *bin_start, __global const float4 *bin_vtx, __global const float2 *bin_vsq, \
-        const float inv_bin, const int4 bin_dims, const float threshold, const float sharpness  \
-        IM_NOISE_ARGS
+    __global const int *bin_start, __global const float *bin_chunks, const float inv_bin,       \
+        const int4 bin_dims, const float threshold, const float sharpness IM_NOISE_ARGS
 #define IM_FIELD_FILL(f)                                                                       \
     im_field_t f;                                                                              \
-    f.bin_start = bin_start; f.vtx = bin_vtx; f.vsq = bin_vsq; f.inv_bin = inv_bin;            \
+    f.bin_start = bin_start; f.chunks = bin_chunks; f.inv_bin = inv_bin;                      \
     f.bin_dims = bin_dims; f.threshold = threshold; f.sharpness = sharpness;                   \
     IM_NOISE_FILL(f)
 
@@ -175,15 +174,18 @@ __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const 
     for (int i = 0; i < E; ++i) d[i] = 0.0f;
     int end = fld.bin_start[bin + 1];
     for (int j = fld.bin_start[bin]; j < end; ++j) {
-        float4 v = fld.vtx[j];
-        float2 sq = fld.vsq[j];
-        float ey = p0.y - v.y, ez = p0.z - v.z;
-        float qyz = (ey * ey + ez * ez) * v.w;
-        if (qyz >= sq.y) continue;
-        for (int i = 0; i < E; ++i) {
-            float ex = convert_float(base.x + i) * cell - v.x;
-            float q = qyz + ex * ex * v.w;
-            if (q < sq.y) d[i] += sq.x * im_k(q, fld.sharpness);
+        __global const float *ch = fld.chunks + (size_t)j * IM_CHUNK_FLOATS;
+        for (int l = 0; l < IM_LANES; ++l) {
+            float2 sq;
+            float4 v = im_chunk_vertex(ch, l, &sq);
+            float ey = p0.y - v.y, ez = p0.z - v.z;
+            float qyz = (ey * ey + ez * ez) * v.w;
+            if (qyz >= sq.y) continue;
+            for (int i = 0; i < E; ++i) {
+                float ex = convert_float(base.x + i) * cell - v.x;
+                float q = qyz + ex * ex * v.w;
+                if (q < sq.y) d[i] += sq.x * im_k(q, fld.sharpness);
+            }
         }
     }
     __global float *out = corners + (size_t)slot * IM_BRICK_CORNERS + row * E;

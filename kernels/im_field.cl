@@ -1,38 +1,43 @@
 /* Field terms: the falloff k(q), its derivative, and F(p) / grad F(p) over the vertex bins. */
 
-/* k(q) for q inside the support; callers test the support (q < vsq.y) first. */
-inline float im_k(float q, float b)
-{
+/* k(q) and dk/dq inside the support, as expressions of q (a float or an im_lanes_t) and b;
+ * callers test the support (q < q_cut) first. linear is singular at q = 0 (a cone tip): its
+ * derivative is clamped there, which gives a zero-length gradient that the shader tolerates. */
 #if IM_FALLOFF == IM_FALLOFF_LINEAR
-    return 1.0f - sqrt(q);
+#define IM_K_OF(q, b) (1.0f - sqrt(q))
+#define IM_DK_OF(q, b) ((q) > 0.0f ? -0.5f * rsqrt(q) : 0.0f)
 #elif IM_FALLOFF == IM_FALLOFF_SOFT
-    float w = 1.0f - q;
-    return w * w * w;
+#define IM_K_OF(q, b) ((1.0f - (q)) * (1.0f - (q)) * (1.0f - (q)))
+#define IM_DK_OF(q, b) (-3.0f * (1.0f - (q)) * (1.0f - (q)))
 #elif IM_FALLOFF == IM_FALLOFF_WYVILL
-    return 1.0f + q * (-22.0f / 9.0f + q * (17.0f / 9.0f - q * (4.0f / 9.0f)));
+#define IM_K_OF(q, b) (1.0f + (q) * (-22.0f / 9.0f + (q) * (17.0f / 9.0f - (q) * (4.0f / 9.0f))))
+#define IM_DK_OF(q, b) (-22.0f / 9.0f + (q) * (34.0f / 9.0f - (q) * (12.0f / 9.0f)))
 #elif IM_FALLOFF == IM_FALLOFF_BLINN
-    return exp(-b * q);
+#define IM_K_OF(q, b) exp(-(b) * (q))
+#define IM_DK_OF(q, b) (-(b) * exp(-(b) * (q)))
 #else
-    return 1.0f / fmax(q, IM_Q_FLOOR);
+#define IM_K_OF(q, b) (1.0f / fmax(q, IM_Q_FLOOR))
+#define IM_DK_OF(q, b) ((q) > IM_Q_FLOOR ? -1.0f / ((q) * (q)) : 0.0f)
 #endif
-}
 
-/* dk/dq inside the support. linear is singular at q = 0 (a cone tip): the derivative is
- * clamped there, which gives a zero-length gradient that the shader tolerates. */
-inline float im_dk(float q, float b)
+inline float im_k(float q, float b) { return IM_K_OF(q, b); }
+inline float im_dk(float q, float b) { return IM_DK_OF(q, b); }
+inline im_lanes_t im_k_lanes(im_lanes_t q, float b) { return IM_K_OF(q, b); }
+inline im_lanes_t im_dk_lanes(im_lanes_t q, float b) { return IM_DK_OF(q, b); }
+
+/* The sum of an im_lanes_t's lanes, pairwise. */
+inline float im_lanes_sum(im_lanes_t v)
 {
-#if IM_FALLOFF == IM_FALLOFF_LINEAR
-    return q > 0.0f ? -0.5f * rsqrt(q) : 0.0f;
-#elif IM_FALLOFF == IM_FALLOFF_SOFT
-    float w = 1.0f - q;
-    return -3.0f * w * w;
-#elif IM_FALLOFF == IM_FALLOFF_WYVILL
-    return -22.0f / 9.0f + q * (34.0f / 9.0f - q * (12.0f / 9.0f));
-#elif IM_FALLOFF == IM_FALLOFF_BLINN
-    return -b * exp(-b * q);
+#if IM_LANES == 16
+    float8 h = v.lo + v.hi;
+    float4 g = h.lo + h.hi;
+#elif IM_LANES == 8
+    float4 g = v.lo + v.hi;
 #else
-    return q > IM_Q_FLOOR ? -1.0f / (q * q) : 0.0f;
+    float4 g = v;
 #endif
+    float2 f = g.lo + g.hi;
+    return f.x + f.y;
 }
 
 inline int im_bin_of(const im_field_t *fld, float3 p)
@@ -50,21 +55,22 @@ inline int im_box_bin(const im_field_t *fld, int3 box, int per_bin)
     return (c.z * fld->bin_dims.y + c.y) * fld->bin_dims.x + c.x;
 }
 
-/* D(p): the sum of the terms of every vertex listed in p's bin. */
+/* D(p): the sum of the terms of every vertex listed in p's bin, a chunk of IM_LANES terms at
+ * a time (the lanes summed at the end). */
 inline float im_density(const im_field_t *fld, float3 p)
 {
     int bin = im_bin_of(fld, p);
     int end = fld->bin_start[bin + 1];
-    float sum = 0.0f;
-    for (int i = fld->bin_start[bin]; i < end; ++i) {
-        float4 v = fld->vtx[i];
-        float2 sq = fld->vsq[i];
-        float3 e = p - v.xyz;
-        float q = dot(e, e) * v.w;
-        if (q < sq.y)
-            sum += sq.x * im_k(q, fld->sharpness);
+    im_lanes_t sum = (im_lanes_t)(0.0f);
+    for (int j = fld->bin_start[bin]; j < end; ++j) {
+        __global const float *c = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
+        im_lanes_t ex = p.x - im_vload_lanes(0, c), ey = p.y - im_vload_lanes(0, c + IM_LANES);
+        im_lanes_t ez = p.z - im_vload_lanes(0, c + 2 * IM_LANES);
+        im_lanes_t q = (ex * ex + ey * ey + ez * ez) * im_vload_lanes(0, c + 3 * IM_LANES);
+        im_lanes_t term = im_vload_lanes(0, c + 4 * IM_LANES) * im_k_lanes(q, fld->sharpness);
+        sum += q < im_vload_lanes(0, c + 5 * IM_LANES) ? term : (im_lanes_t)(0.0f);
     }
-    return sum;
+    return im_lanes_sum(sum);
 }
 
 /* D(p) and grad D(p). */
@@ -72,20 +78,24 @@ inline float im_density_grad(const im_field_t *fld, float3 p, float3 *grad)
 {
     int bin = im_bin_of(fld, p);
     int end = fld->bin_start[bin + 1];
-    float sum = 0.0f;
-    float3 g = (float3)(0.0f);
-    for (int i = fld->bin_start[bin]; i < end; ++i) {
-        float4 v = fld->vtx[i];
-        float2 sq = fld->vsq[i];
-        float3 e = p - v.xyz;
-        float q = dot(e, e) * v.w;
-        if (q < sq.y) {
-            sum += sq.x * im_k(q, fld->sharpness);
-            g += (sq.x * im_dk(q, fld->sharpness) * 2.0f * v.w) * e;
-        }
+    im_lanes_t sum = (im_lanes_t)(0.0f), gx = sum, gy = sum, gz = sum;
+    for (int j = fld->bin_start[bin]; j < end; ++j) {
+        __global const float *c = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
+        im_lanes_t ex = p.x - im_vload_lanes(0, c), ey = p.y - im_vload_lanes(0, c + IM_LANES);
+        im_lanes_t ez = p.z - im_vload_lanes(0, c + 2 * IM_LANES);
+        im_lanes_t w = im_vload_lanes(0, c + 3 * IM_LANES);
+        im_lanes_t s = im_vload_lanes(0, c + 4 * IM_LANES);
+        im_lanes_t q = (ex * ex + ey * ey + ez * ez) * w;
+        im_lanes_int_t in = q < im_vload_lanes(0, c + 5 * IM_LANES);
+        im_lanes_t zero = (im_lanes_t)(0.0f);
+        sum += in ? s * im_k_lanes(q, fld->sharpness) : zero;
+        im_lanes_t dg = in ? s * im_dk_lanes(q, fld->sharpness) * 2.0f * w : zero;
+        gx += dg * ex;
+        gy += dg * ey;
+        gz += dg * ez;
     }
-    *grad = g;
-    return sum;
+    *grad = (float3)(im_lanes_sum(gx), im_lanes_sum(gy), im_lanes_sum(gz));
+    return im_lanes_sum(sum);
 }
 
 /* F(p) = D(p) (1 + a fbm(p)); without noise F = D. */

@@ -16,16 +16,19 @@ inline float2 im_box_bounds(const im_field_t *fld, int bin, float3 blo, float3 b
 {
     float lo = 0.0f, hi = 0.0f;
     int end = fld->bin_start[bin + 1];
-    for (int i = fld->bin_start[bin]; i < end; ++i) {
-        float4 v = fld->vtx[i];
-        float2 sq = fld->vsq[i];
-        float qf, qn = im_box_q(v, blo, bhi, &qf);
-        if (qn >= sq.y)
-            continue;
-        float kn = im_k(qn, fld->sharpness);
-        float kf = qf < sq.y ? im_k(qf, fld->sharpness) : 0.0f;
-        if (sq.x >= 0.0f) { hi += sq.x * kn; lo += sq.x * kf; }
-        else              { hi += sq.x * kf; lo += sq.x * kn; }
+    for (int j = fld->bin_start[bin]; j < end; ++j) {
+        __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
+        for (int l = 0; l < IM_LANES; ++l) {
+            float2 sq;
+            float4 v = im_chunk_vertex(ch, l, &sq);
+            float qf, qn = im_box_q(v, blo, bhi, &qf);
+            if (qn >= sq.y)
+                continue;
+            float kn = im_k(qn, fld->sharpness);
+            float kf = qf < sq.y ? im_k(qf, fld->sharpness) : 0.0f;
+            if (sq.x >= 0.0f) { hi += sq.x * kn; lo += sq.x * kf; }
+            else              { hi += sq.x * kf; lo += sq.x * kn; }
+        }
     }
     return (float2)(lo, hi);
 }
@@ -41,28 +44,33 @@ inline void im_block_cell_bounds(const im_field_t *fld, int bin, float3 blo, flo
     for (int c = 0; c < 8; ++c) lo[c] = hi[c] = 0.0f;
     float3 mid = blo + cell, bhi = blo + 2.0f * cell;
     int end = fld->bin_start[bin + 1];
-    for (int i = fld->bin_start[bin]; i < end; ++i) {
-        float4 v = fld->vtx[i];
-        float2 sq = fld->vsq[i];
-        float3 n0 = fmax(fmax(blo - v.xyz, v.xyz - mid), (float3)(0.0f));
-        float3 n1 = fmax(fmax(mid - v.xyz, v.xyz - bhi), (float3)(0.0f));
-        float3 f0 = fmax(fabs(v.xyz - blo), fabs(v.xyz - mid));
-        float3 f1 = fmax(fabs(v.xyz - mid), fabs(v.xyz - bhi));
-        n0 *= n0; n1 *= n1; f0 *= f0; f1 *= f1;
-        float3 nb = fmin(n0, n1);
-        if ((nb.x + nb.y + nb.z) * v.w >= sq.y)
-            continue;
-        for (int c = 0; c < 8; ++c) {
-            float qn = ((c & 1) ? n1.x : n0.x) + ((c & 2) ? n1.y : n0.y) + ((c & 4) ? n1.z : n0.z);
-            float qf = ((c & 1) ? f1.x : f0.x) + ((c & 2) ? f1.y : f0.y) + ((c & 4) ? f1.z : f0.z);
-            qn *= v.w;
-            qf *= v.w;
-            if (qn >= sq.y)
+    for (int j = fld->bin_start[bin]; j < end; ++j) {
+        __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
+        for (int l = 0; l < IM_LANES; ++l) {
+            float2 sq;
+            float4 v = im_chunk_vertex(ch, l, &sq);
+            float3 n0 = fmax(fmax(blo - v.xyz, v.xyz - mid), (float3)(0.0f));
+            float3 n1 = fmax(fmax(mid - v.xyz, v.xyz - bhi), (float3)(0.0f));
+            float3 f0 = fmax(fabs(v.xyz - blo), fabs(v.xyz - mid));
+            float3 f1 = fmax(fabs(v.xyz - mid), fabs(v.xyz - bhi));
+            n0 *= n0; n1 *= n1; f0 *= f0; f1 *= f1;
+            float3 nb = fmin(n0, n1);
+            if ((nb.x + nb.y + nb.z) * v.w >= sq.y)
                 continue;
-            float kn = im_k(qn, fld->sharpness);
-            float kf = qf < sq.y ? im_k(qf, fld->sharpness) : 0.0f;
-            if (sq.x >= 0.0f) { hi[c] += sq.x * kn; lo[c] += sq.x * kf; }
-            else              { hi[c] += sq.x * kf; lo[c] += sq.x * kn; }
+            for (int c = 0; c < 8; ++c) {
+                float qn = ((c & 1) ? n1.x : n0.x) + ((c & 2) ? n1.y : n0.y) +
+                           ((c & 4) ? n1.z : n0.z);
+                float qf = ((c & 1) ? f1.x : f0.x) + ((c & 2) ? f1.y : f0.y) +
+                           ((c & 4) ? f1.z : f0.z);
+                qn *= v.w;
+                qf *= v.w;
+                if (qn >= sq.y)
+                    continue;
+                float kn = im_k(qn, fld->sharpness);
+                float kf = qf < sq.y ? im_k(qf, fld->sharpness) : 0.0f;
+                if (sq.x >= 0.0f) { hi[c] += sq.x * kn; lo[c] += sq.x * kf; }
+                else              { hi[c] += sq.x * kf; lo[c] += sq.x * kn; }
+            }
         }
     }
 }

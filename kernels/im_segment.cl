@@ -53,18 +53,21 @@ inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, floa
     float dmax = 0.0f;
 #endif
     int end = fld->bin_start[bin + 1];
-    for (int i = fld->bin_start[bin]; i < end; ++i) {
-        float4 v = fld->vtx[i];
-        float2 sq = fld->vsq[i];
-        float qf, qn = im_box_q(v, blo, bhi, &qf);
-        if (qn >= sq.y)
-            continue;
-        qf = fmin(qf, sq.y);
-        lam += fabs(sq.x) * 2.0f * sqrt(v.w) * im_dk_sqrtq_bound(qn, qf, fld->sharpness);
-        m2 += fabs(sq.x) * 2.0f * v.w * im_d2k_bound(qn, qf, fld->sharpness);
-#if IM_NOISE
-        dmax += fabs(sq.x) * im_k(qn, fld->sharpness);
-#endif
+    for (int j = fld->bin_start[bin]; j < end; ++j) {
+        __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
+        for (int l = 0; l < IM_LANES; ++l) {
+            float2 sq;
+            float4 v = im_chunk_vertex(ch, l, &sq);
+            float qf, qn = im_box_q(v, blo, bhi, &qf);
+            if (qn >= sq.y)
+                continue;
+            qf = fmin(qf, sq.y);
+            lam += fabs(sq.x) * 2.0f * sqrt(v.w) * im_dk_sqrtq_bound(qn, qf, fld->sharpness);
+            m2 += fabs(sq.x) * 2.0f * v.w * im_d2k_bound(qn, qf, fld->sharpness);
+    #if IM_NOISE
+            dmax += fabs(sq.x) * im_k(qn, fld->sharpness);
+    #endif
+        }
     }
 #if IM_NOISE
     float3 ad = fabs(r.d);

@@ -18,7 +18,7 @@ import numpy as np
 from . import prep as P
 from .lattice import LADDER_STEPS, world_lattice
 from .scene import Scene
-from .spec import BRICK, MASK_WORDS, KernelSpec
+from .spec import BRICK, LANES, MASK_WORDS, KernelSpec
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,8 @@ def memory_bound(scene: Scene, spec: KernelSpec, vertices: int) -> int:
     res = scene.render.grid.resolution_bound
     per_axis = math.ceil((math.floor(res * 2.0 ** (1.0 / LADDER_STEPS)) + 1) / BRICK) + 1
     bricks = per_axis**3
-    entries = min(vertices * bricks, max(P.MAX_BIN_ENTRIES, vertices))
+    # with each bin's padding to whole chunks (at most LANES - 1 columns a bin)
+    entries = min((vertices + LANES - 1) * bricks, max(P.MAX_BIN_ENTRIES, vertices + LANES - 1))
     # brick table, bin offsets, and twice the bins: the front's coarser levels have their own
     mem = bricks * 4 + (bricks + 1) * 4 + 2 * entries * 24
     if spec.method == "grid":

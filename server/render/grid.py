@@ -142,8 +142,7 @@ def field_args(
     """The field's kernel arguments (im_field.cl's IM_FIELD_ARGS), the bins uploaded."""
     args: list = [
         dev.buf(bins.start),
-        dev.buf(bins.vtx),
-        dev.buf(bins.vsq),
+        dev.buf(bins.chunks),
         np.float32(1.0 / bins.bin_size),
         i4(bins.dims),
         np.float32(scene.field.threshold),

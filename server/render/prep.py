@@ -17,8 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .scene import Falloff, Noise, Scene
+from .spec import LANES
 
-#: Vertex-bin entries allowed before bins are made coarser (24 bytes each on the device).
+#: Vertex-bin entries allowed before bins are made coarser (24 bytes each on the device),
+#: counting each bin's padding to whole chunks of LANES.
 MAX_BIN_ENTRIES = 24_000_000
 #: Bins allowed (4 bytes each for the offsets).
 MAX_BINS = 4_000_000
@@ -232,23 +234,27 @@ def make_lattice(box_hi: np.ndarray, resolution: int, brick: int) -> Lattice:
 
 @dataclass
 class Bins:
-    """Per bin, a contiguous copy of every vertex whose support overlaps the bin."""
+    """Per bin, a contiguous copy of every vertex whose support overlaps the bin, in chunks of
+    LANES vertices (im_types.h): chunk c is ``chunks[c]``, rows x, y, z (local), 1/R^2, s and
+    q_cut, one column per vertex; a bin's last chunk is padded with columns of zeros (q_cut 0:
+    a term that is 0 everywhere)."""
 
-    start: np.ndarray  # (nbins+1,) int32
-    vtx: np.ndarray  # (entries, 4) float32: local xyz, 1/R^2
-    vsq: np.ndarray  # (entries, 2) float32: s, q_cut
+    start: np.ndarray  # (nbins+1,) int32 offsets into chunks
+    chunks: np.ndarray  # (nchunks, 6, LANES) float32
+    entries: int  # vertex copies, padding not counted
     bin_bricks: int  # bin edge in bricks
     dims: tuple[int, int, int]
     bin_size: float  # world units
 
     @property
-    def entries(self) -> int:
-        return int(self.vtx.shape[0])
-
-    @property
     def nbytes(self) -> int:
-        """Host (and device) bytes of the three arrays."""
-        return self.start.nbytes + self.vtx.nbytes + self.vsq.nbytes
+        """Host (and device) bytes of the two arrays."""
+        return self.start.nbytes + self.chunks.nbytes
+
+    def vertices(self, b: int) -> np.ndarray:
+        """Bin b's list, padding left out: (n, 6) float32 rows of x, y, z, 1/R^2, s, q_cut."""
+        rows = self.chunks[self.start[b] : self.start[b + 1]].transpose(0, 2, 1).reshape(-1, 6)
+        return rows[rows[:, 5] > 0]
 
 
 def _bin_ranges(prep: FieldPrep, size: float, dims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -289,7 +295,9 @@ def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None, min_k: int =
         while True:
             dims, _, _, _, counts = layout(kk)
             entries, nbins = int(counts.sum()), int(np.prod(dims))
-            if entries <= MAX_BIN_ENTRIES and nbins <= MAX_BINS:
+            # at most LANES - 1 columns of padding per bin that lists anything
+            padded = entries + min(nbins, entries) * (LANES - 1)
+            if padded <= MAX_BIN_ENTRIES and nbins <= MAX_BINS:
                 cands.append((kk, entries / nbins))
             if np.all(dims == 1):
                 break
@@ -320,23 +328,26 @@ def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None, min_k: int =
     # order (what a lexsort on (vid, bin_id) gives, at a fraction of its cost)
     order = np.argsort(bin_id, kind="stable")
     bin_id, vid = bin_id[order], vid[order]
+    per_bin = np.bincount(bin_id, minlength=nbins)
+    first_entry = np.cumsum(per_bin) - per_bin
+    chunks_per_bin = -(-per_bin // LANES)
     start = np.zeros(nbins + 1, dtype=np.int64)
-    start[1:] = np.cumsum(np.bincount(bin_id, minlength=nbins))
-    start = start.astype(np.int32)
+    start[1:] = np.cumsum(chunks_per_bin)
+    # each entry's column in the padded lists: its bin's first column plus its rank in the bin
+    col = (start[:-1] * LANES - first_entry)[bin_id] + np.arange(entries)
     # per vertex in float32 first, then gathered: half the bytes moved per entry
-    per_vtx = np.empty((n, 4), dtype=np.float32)
+    per_vtx = np.empty((n, 6), dtype=np.float32)
     per_vtx[:, :3] = prep.pos
     per_vtx[:, 3] = prep.inv_r2
-    per_vsq = np.empty((n, 2), dtype=np.float32)
-    per_vsq[:, 0] = prep.strength
+    per_vtx[:, 4] = prep.strength
     # float32 of a huge q_cut would overflow to inf: fine, it only means "no cut".
-    per_vsq[:, 1] = np.minimum(prep.q_cut, 3.0e38)
-    vtx = per_vtx[vid]
-    vsq = per_vsq[vid]
+    per_vtx[:, 5] = np.minimum(prep.q_cut, 3.0e38)
+    chunks = np.zeros((int(start[-1]), 6, LANES), dtype=np.float32)
+    chunks[col // LANES, :, col % LANES] = per_vtx[vid]
     return Bins(
-        start=start,
-        vtx=vtx,
-        vsq=vsq,
+        start=start.astype(np.int32),
+        chunks=chunks,
+        entries=entries,
         bin_bricks=k,
         dims=(int(dims[0]), int(dims[1]), int(dims[2])),
         bin_size=size,

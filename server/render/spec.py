@@ -29,6 +29,9 @@ BRICK = 8
 #: Bricks along each edge of a coarse cell (IM_COARSE): the occupancy level above the bricks.
 COARSE = 4
 MASK_WORDS = (BRICK**3 + 31) // 32
+#: Vertices per chunk of a bin (IM_LANES): a point's field sums a chunk in vector arithmetic,
+#: so build_bins pads each bin's list to a multiple of it.
+LANES = 8
 #: Brick table entries of bricks without stored corners: the side of T the whole brick is on
 #: (IM_SLOT_OUTSIDE / IM_SLOT_INSIDE of im_config.h).
 SLOT_OUTSIDE = -1
@@ -84,6 +87,7 @@ class KernelSpec:
             f"-DIM_WANT_COST={int(self.cost)}",
             f"-DIM_BRICK={BRICK}",
             f"-DIM_COARSE={COARSE}",
+            f"-DIM_LANES={LANES}",
         ]
 
     def key(self) -> str:
