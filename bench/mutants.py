@@ -57,8 +57,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         name="negative-strength-no-swap",
         file="kernels/im_grid.cl",
-        original="else              { hi += sq.x * kf; lo += sq.x * kn; }",
-        replacement="else              { hi += sq.x * kn; lo += sq.x * kf; }",
+        original="hi += s * (pos ? kn : kf);\n        lo += s * (pos ? kf : kn);",
+        replacement="hi += s * kn;\n        lo += s * kf;",
         tests=BOUNDS_TESTS,
         why="im_box_bounds: a negative strength must take its far point for hi, near for lo",
     ),
@@ -162,8 +162,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         name="lipschitz-quartered",
         file="kernels/im_segment.cl",
-        original="lam += fabs(sq.x) * 2.0f * sqrt(v.w)",
-        replacement="lam += fabs(sq.x) * 0.5f * sqrt(v.w)",
+        original="lam += s * 2.0f * sqrt(wl)",
+        replacement="lam += s * 0.5f * sqrt(wl)",
         tests=("tests/kernels/test_lipschitz.py",),
         why="im_segment_bounds: a bound a quarter of the slope lets segment tracing step over "
         "a crossing",
@@ -171,8 +171,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         name="curvature-quartered",
         file="kernels/im_segment.cl",
-        original="m2 += fabs(sq.x) * 2.0f * v.w",
-        replacement="m2 += fabs(sq.x) * 0.5f * v.w",
+        original="m2 += s * 2.0f * wl",
+        replacement="m2 += s * 0.5f * wl",
         tests=("tests/kernels/test_lipschitz.py",),
         why="im_segment_bounds: a bound on |F''| a quarter of the truth makes the second-order "
         "safe step longer than safe",
@@ -207,8 +207,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         name="block-halves-swapped",
         file="kernels/im_grid.cl",
-        original="float qn = ((c & 1) ? n1.x : n0.x)",
-        replacement="float qn = ((c & 1) ? n0.x : n1.x)",
+        original="im_lanes_t qn = (((c & 1) ? nx1 : nx0)",
+        replacement="im_lanes_t qn = (((c & 1) ? nx0 : nx1)",
         tests=("tests/kernels/test_bounds.py::test_block_bounds_hold_every_sample_of_each_cell",),
         why="im_block_cell_bounds: a cell bounded by its neighbour's nearest distances along x "
         "can rule out a crossing it holds, so the no-miss test drops a maybe cell",

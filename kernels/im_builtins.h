@@ -13,8 +13,8 @@
  * builtins, which map to its instructions: it keeps them.
  *
  * Only the forms these kernels use are given (dot and all of 3-vectors; fmin and fmax of float,
- * float3, float4, float8 and float16, with a scalar second operand too; sqrt of float and of
- * 4, 8 and 16 lanes; clamp of float, of float3 with scalar bounds and of int3): another form
+ * float3, float4, float8 and float16, with a scalar second operand too; fabs and sqrt of float
+ * and of 4, 8 and 16 lanes; clamp of float, of float3 with scalar bounds and of int3): another form
  * fails to compile rather than change meaning. */
 #ifndef IM_BUILTINS_H
 #define IM_BUILTINS_H
@@ -58,6 +58,8 @@ IM_MINMAX(int3, int)
 IM_OVL float im_fabs(float a) { return as_float(as_uint(a) & 0x7fffffffu); }
 IM_OVL float3 im_fabs(float3 a) { return as_float3(as_uint3(a) & 0x7fffffffu); }
 IM_OVL float4 im_fabs(float4 a) { return as_float4(as_uint4(a) & 0x7fffffffu); }
+IM_OVL float8 im_fabs(float8 a) { return as_float8(as_uint8(a) & 0x7fffffffu); }
+IM_OVL float16 im_fabs(float16 a) { return as_float16(as_uint16(a) & 0x7fffffffu); }
 IM_OVL float im_sqrt(float a) { return __builtin_sqrtf(a); }
 /* per lane (LLVM's SLP vectorizer makes one vector square root of them) */
 #define IM_SQRT_LANES(T, n)                                                                    \

@@ -154,10 +154,10 @@ __kernel void im_classify_bricks(IM_FIELD_ARGS, __global const int4 *bricks, con
 #if IM_METHOD == IM_METHOD_GRID
 
 /* Corner values F - T of each kept brick, (IM_BRICK+1)^3 per brick, x fastest: one work-item per
- * row of IM_BRICK+1 corners along x, over the brick's bin. A vertex's y and z offsets are shared
- * by the row, so one test drops a vertex whose support misses the row (most of a bin's, for
- * small radii) before any corner is looked at; the row's densities are summed in registers,
- * then the noise factor. */
+ * row of IM_BRICK+1 corners along x, over the brick's bin, a chunk of IM_LANES vertices at a
+ * time. A vertex's y and z offsets are shared by the row, so one test drops a chunk none of
+ * whose supports reaches the row (most of a bin's, for small radii) before any corner is looked
+ * at; the row's densities are summed in registers, lane by lane, then the noise factor. */
 __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const int n,
                               const float cell, const int bin_bricks, __global float *corners)
 {
@@ -170,27 +170,27 @@ __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const 
     int3 base = b * IM_BRICK + (int3)(0, row % E, row / E);
     float3 p0 = convert_float3(base) * cell;
     int bin = im_box_bin(&fld, b, bin_bricks);
-    float d[IM_BRICK + 1];
-    for (int i = 0; i < E; ++i) d[i] = 0.0f;
+    im_lanes_t d[IM_BRICK + 1];
+    for (int i = 0; i < E; ++i) d[i] = (im_lanes_t)(0.0f);
     int end = fld.bin_start[bin + 1];
     for (int j = fld.bin_start[bin]; j < end; ++j) {
         __global const float *ch = fld.chunks + (size_t)j * IM_CHUNK_FLOATS;
-        for (int l = 0; l < IM_LANES; ++l) {
-            float2 sq;
-            float4 v = im_chunk_vertex(ch, l, &sq);
-            float ey = p0.y - v.y, ez = p0.z - v.z;
-            float qyz = (ey * ey + ez * ez) * v.w;
-            if (qyz >= sq.y) continue;
-            for (int i = 0; i < E; ++i) {
-                float ex = convert_float(base.x + i) * cell - v.x;
-                float q = qyz + ex * ex * v.w;
-                if (q < sq.y) d[i] += sq.x * im_k(q, fld.sharpness);
-            }
+        im_lanes_t w = im_vload_lanes(0, ch + 3 * IM_LANES);
+        im_lanes_t cut = im_vload_lanes(0, ch + 5 * IM_LANES);
+        im_lanes_t ey = p0.y - im_vload_lanes(0, ch + IM_LANES);
+        im_lanes_t ez = p0.z - im_vload_lanes(0, ch + 2 * IM_LANES);
+        im_lanes_t qyz = (ey * ey + ez * ez) * w;
+        if (!im_lanes_any(qyz < cut)) continue;
+        im_lanes_t vx = im_vload_lanes(0, ch), s = im_vload_lanes(0, ch + 4 * IM_LANES);
+        for (int i = 0; i < E; ++i) {
+            im_lanes_t ex = convert_float(base.x + i) * cell - vx;
+            im_lanes_t q = qyz + ex * ex * w;
+            d[i] += q < cut ? s * im_k_lanes(q, fld.sharpness) : (im_lanes_t)(0.0f);
         }
     }
     __global float *out = corners + (size_t)slot * IM_BRICK_CORNERS + row * E;
     for (int i = 0; i < E; ++i) {
-        float f = d[i];
+        float f = im_lanes_sum(d[i]);
 #if IM_NOISE
         if (f != 0.0f)
             f *= 1.0f + fld.noise_amp * im_fbm(&fld, (float3)(convert_float(base.x + i) * cell,

@@ -25,6 +25,21 @@ inline float im_dk(float q, float b) { return IM_DK_OF(q, b); }
 inline im_lanes_t im_k_lanes(im_lanes_t q, float b) { return IM_K_OF(q, b); }
 inline im_lanes_t im_dk_lanes(im_lanes_t q, float b) { return IM_DK_OF(q, b); }
 
+/* Whether any lane of a comparison's result is true (its sign bit set). */
+inline int im_lanes_any(im_lanes_int_t m)
+{
+#if IM_LANES == 16
+    int8 h = m.lo | m.hi;
+    int4 g = h.lo | h.hi;
+#elif IM_LANES == 8
+    int4 g = m.lo | m.hi;
+#else
+    int4 g = m;
+#endif
+    int2 f = g.lo | g.hi;
+    return (f.x | f.y) < 0;
+}
+
 /* The sum of an im_lanes_t's lanes, pairwise. */
 inline float im_lanes_sum(im_lanes_t v)
 {

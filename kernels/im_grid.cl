@@ -1,77 +1,87 @@
 /* Grid preparation: conservative bounds of D over bricks (the front's test), corner densities of
  * the bricks the front kept, and the alive test of each brick. */
 
-/* q of vertex v (xyz, w = 1/R^2) at the nearest (*qf: farthest) point of the box [blo, bhi]. */
-inline float im_box_q(float4 v, float3 blo, float3 bhi, float *qf)
+/* The nearest (*far2: farthest) squared distance along one axis from IM_LANES coordinates x
+ * to the interval [lo, hi]. */
+inline im_lanes_t im_lanes_gap2(im_lanes_t x, float lo, float hi, im_lanes_t *far2)
 {
-    float3 en = fmax(fmax(blo - v.xyz, v.xyz - bhi), (float3)(0.0f));
-    float3 ef = fmax(fabs(v.xyz - blo), fabs(v.xyz - bhi));
-    *qf = dot(ef, ef) * v.w;
-    return dot(en, en) * v.w;
+    im_lanes_t n = fmax(fmax(lo - x, x - hi), 0.0f);
+    im_lanes_t f = fmax(fabs(x - lo), fabs(x - hi));
+    *far2 = f * f;
+    return n * n;
 }
 
-/* Bounds (lo, hi) of D over the box [blo, bhi]. Each term is bounded by k at the nearest and
- * the farthest point of the box (k decreases in q); negative strengths swap the roles. */
+/* Bounds (lo, hi) of D over the box [blo, bhi], a chunk of the bin at a time. Each term is
+ * bounded by k at the nearest and the farthest point of the box (k decreases in q); negative
+ * strengths swap the roles. */
 inline float2 im_box_bounds(const im_field_t *fld, int bin, float3 blo, float3 bhi)
 {
-    float lo = 0.0f, hi = 0.0f;
+    im_lanes_t lo = (im_lanes_t)(0.0f), hi = lo, zero = lo;
     int end = fld->bin_start[bin + 1];
     for (int j = fld->bin_start[bin]; j < end; ++j) {
         __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
-        for (int l = 0; l < IM_LANES; ++l) {
-            float2 sq;
-            float4 v = im_chunk_vertex(ch, l, &sq);
-            float qf, qn = im_box_q(v, blo, bhi, &qf);
-            if (qn >= sq.y)
-                continue;
-            float kn = im_k(qn, fld->sharpness);
-            float kf = qf < sq.y ? im_k(qf, fld->sharpness) : 0.0f;
-            if (sq.x >= 0.0f) { hi += sq.x * kn; lo += sq.x * kf; }
-            else              { hi += sq.x * kf; lo += sq.x * kn; }
-        }
+        im_lanes_t fx, fy, fz;
+        im_lanes_t nx = im_lanes_gap2(im_vload_lanes(0, ch), blo.x, bhi.x, &fx);
+        im_lanes_t ny = im_lanes_gap2(im_vload_lanes(0, ch + IM_LANES), blo.y, bhi.y, &fy);
+        im_lanes_t nz = im_lanes_gap2(im_vload_lanes(0, ch + 2 * IM_LANES), blo.z, bhi.z, &fz);
+        im_lanes_t w = im_vload_lanes(0, ch + 3 * IM_LANES);
+        im_lanes_t s = im_vload_lanes(0, ch + 4 * IM_LANES);
+        im_lanes_t cut = im_vload_lanes(0, ch + 5 * IM_LANES);
+        im_lanes_t qn = (nx + ny + nz) * w, qf = (fx + fy + fz) * w;
+        im_lanes_t kn = qn < cut ? im_k_lanes(qn, fld->sharpness) : zero;
+        im_lanes_t kf = qf < cut ? im_k_lanes(qf, fld->sharpness) : zero;
+        im_lanes_int_t pos = s >= 0.0f;
+        hi += s * (pos ? kn : kf);
+        lo += s * (pos ? kf : kn);
     }
-    return (float2)(lo, hi);
+    return (float2)(im_lanes_sum(lo), im_lanes_sum(hi));
 }
 
 /* Bounds (lo[c], hi[c]) of D over each cell of the 2x2x2 block of cells of edge `cell` from
  * blo, c the cell's offset bits (x first), in one pass over the bin: a term's nearest and
  * farthest squared distances to a box are sums over the axes, and per axis the block has two
- * halves, so two pairs per axis give all eight cells. A term that reaches no point of the
- * block is skipped at once. */
+ * halves, so two pairs per axis give all eight cells. A chunk of the bin none of whose terms
+ * reaches the block is skipped at once. */
 inline void im_block_cell_bounds(const im_field_t *fld, int bin, float3 blo, float cell,
                                  float *lo, float *hi)
 {
-    for (int c = 0; c < 8; ++c) lo[c] = hi[c] = 0.0f;
+    im_lanes_t vlo[8], vhi[8], zero = (im_lanes_t)(0.0f);
+    for (int c = 0; c < 8; ++c) vlo[c] = vhi[c] = zero;
     float3 mid = blo + cell, bhi = blo + 2.0f * cell;
     int end = fld->bin_start[bin + 1];
     for (int j = fld->bin_start[bin]; j < end; ++j) {
         __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
-        for (int l = 0; l < IM_LANES; ++l) {
-            float2 sq;
-            float4 v = im_chunk_vertex(ch, l, &sq);
-            float3 n0 = fmax(fmax(blo - v.xyz, v.xyz - mid), (float3)(0.0f));
-            float3 n1 = fmax(fmax(mid - v.xyz, v.xyz - bhi), (float3)(0.0f));
-            float3 f0 = fmax(fabs(v.xyz - blo), fabs(v.xyz - mid));
-            float3 f1 = fmax(fabs(v.xyz - mid), fabs(v.xyz - bhi));
-            n0 *= n0; n1 *= n1; f0 *= f0; f1 *= f1;
-            float3 nb = fmin(n0, n1);
-            if ((nb.x + nb.y + nb.z) * v.w >= sq.y)
-                continue;
-            for (int c = 0; c < 8; ++c) {
-                float qn = ((c & 1) ? n1.x : n0.x) + ((c & 2) ? n1.y : n0.y) +
-                           ((c & 4) ? n1.z : n0.z);
-                float qf = ((c & 1) ? f1.x : f0.x) + ((c & 2) ? f1.y : f0.y) +
-                           ((c & 4) ? f1.z : f0.z);
-                qn *= v.w;
-                qf *= v.w;
-                if (qn >= sq.y)
-                    continue;
-                float kn = im_k(qn, fld->sharpness);
-                float kf = qf < sq.y ? im_k(qf, fld->sharpness) : 0.0f;
-                if (sq.x >= 0.0f) { hi[c] += sq.x * kn; lo[c] += sq.x * kf; }
-                else              { hi[c] += sq.x * kf; lo[c] += sq.x * kn; }
-            }
+        im_lanes_t x = im_vload_lanes(0, ch), y = im_vload_lanes(0, ch + IM_LANES);
+        im_lanes_t z = im_vload_lanes(0, ch + 2 * IM_LANES);
+        im_lanes_t w = im_vload_lanes(0, ch + 3 * IM_LANES);
+        im_lanes_t s = im_vload_lanes(0, ch + 4 * IM_LANES);
+        im_lanes_t cut = im_vload_lanes(0, ch + 5 * IM_LANES);
+        /* per axis, the nearest (n) and farthest (f) squared distances to each half */
+        im_lanes_t fx0, fx1, fy0, fy1, fz0, fz1;
+        im_lanes_t nx0 = im_lanes_gap2(x, blo.x, mid.x, &fx0);
+        im_lanes_t nx1 = im_lanes_gap2(x, mid.x, bhi.x, &fx1);
+        im_lanes_t ny0 = im_lanes_gap2(y, blo.y, mid.y, &fy0);
+        im_lanes_t ny1 = im_lanes_gap2(y, mid.y, bhi.y, &fy1);
+        im_lanes_t nz0 = im_lanes_gap2(z, blo.z, mid.z, &fz0);
+        im_lanes_t nz1 = im_lanes_gap2(z, mid.z, bhi.z, &fz1);
+        im_lanes_t nb = (fmin(nx0, nx1) + fmin(ny0, ny1) + fmin(nz0, nz1)) * w;
+        if (!im_lanes_any(nb < cut))
+            continue;
+        im_lanes_int_t pos = s >= 0.0f;
+        for (int c = 0; c < 8; ++c) {
+            im_lanes_t qn = (((c & 1) ? nx1 : nx0) + ((c & 2) ? ny1 : ny0) +
+                             ((c & 4) ? nz1 : nz0)) * w;
+            im_lanes_t qf = (((c & 1) ? fx1 : fx0) + ((c & 2) ? fy1 : fy0) +
+                             ((c & 4) ? fz1 : fz0)) * w;
+            im_lanes_t kn = qn < cut ? im_k_lanes(qn, fld->sharpness) : zero;
+            im_lanes_t kf = qf < cut ? im_k_lanes(qf, fld->sharpness) : zero;
+            vhi[c] += s * (pos ? kn : kf);
+            vlo[c] += s * (pos ? kf : kn);
         }
+    }
+    for (int c = 0; c < 8; ++c) {
+        lo[c] = im_lanes_sum(vlo[c]);
+        hi[c] = im_lanes_sum(vhi[c]);
     }
 }
 

@@ -8,22 +8,25 @@
 typedef float4 im_lanes_t;
 typedef int4 im_lanes_int_t;
 #define im_vload_lanes vload4
+#define im_vstore_lanes vstore4
 #elif IM_LANES == 8
 typedef float8 im_lanes_t;
 typedef int8 im_lanes_int_t;
 #define im_vload_lanes vload8
+#define im_vstore_lanes vstore8
 #else
 typedef float16 im_lanes_t;
 typedef int16 im_lanes_int_t;
 #define im_vload_lanes vload16
+#define im_vstore_lanes vstore16
 #endif
 
 /* The binned base mesh: bins tile the grid box; bin b lists, contiguously, a copy of every
  * vertex whose (tail-cut) support overlaps it, in chunks of IM_LANES vertices (the last one
  * padded with vertices whose term is 0 everywhere: q_cut = 0). A chunk is IM_CHUNK_FLOATS
  * floats: IM_LANES each of x, y, z (the position in the local frame), 1 / R^2, the strength s
- * and q_cut (the term is 0 for q >= q_cut), so a point's field sums a chunk in vector
- * arithmetic (im_field.cl) and a bound reads one vertex at a time (im_chunk_vertex). */
+ * and q_cut (the term is 0 for q >= q_cut), so a point's field, and a box's bounds, sum a
+ * chunk in IM_LANES-wide vector arithmetic (im_field.cl, im_grid.cl, im_segment.cl). */
 typedef struct {
     __global const int *bin_start;    /* nbins + 1 offsets into chunks, in chunks */
     __global const float *chunks;     /* the chunks, IM_CHUNK_FLOATS floats each */
@@ -48,13 +51,6 @@ typedef struct {
 typedef struct {
     float t, g, slope, delta;
 } im_seg_state_t;
-
-/* Vertex l of a bin chunk (its first float at c): xyz, 1 / R^2 in w; *sq: s, q_cut. */
-inline float4 im_chunk_vertex(__global const float *c, int l, float2 *sq)
-{
-    *sq = (float2)(c[4 * IM_LANES + l], c[5 * IM_LANES + l]);
-    return (float4)(c[l], c[IM_LANES + l], c[2 * IM_LANES + l], c[3 * IM_LANES + l]);
-}
 
 /* One ray in the local frame. */
 typedef struct {
