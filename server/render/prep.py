@@ -257,19 +257,49 @@ class Bins:
         return rows[rows[:, 5] > 0]
 
 
-def _bin_ranges(prep: FieldPrep, size: float, dims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _bin_ranges(
+    prep: FieldPrep, size: float, dims: np.ndarray, margin_size: float | None = None,
+    extent: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per vertex, the first and last bin (per axis) of bins of ``size`` its support reaches,
+    hi < lo where none. ``margin_size`` and ``extent`` (the bins' size for the margin, their
+    far edge for "none") default to these bins'; larger ones give wider ranges."""
     # a small relative margin keeps float32 points on a bin face inside both bins' lists
-    margin = prep.support * 1e-5 + size * 1e-6
+    margin = prep.support * 1e-5 + (size if margin_size is None else margin_size) * 1e-6
     lo = np.floor((prep.pos - (prep.support + margin)[:, None]) / size).astype(np.int64)
     hi = np.floor((prep.pos + (prep.support + margin)[:, None]) / size).astype(np.int64)
     lo = np.clip(lo, 0, dims - 1)
     hi = np.clip(hi, 0, dims - 1)
+    far = dims * size if extent is None else extent
     outside = np.any(
-        (prep.pos + prep.support[:, None] < 0) | (prep.pos - prep.support[:, None] > dims * size),
-        axis=1,
+        (prep.pos + prep.support[:, None] < 0) | (prep.pos - prep.support[:, None] > far), axis=1
     )
     hi[outside] = lo[outside] - 1  # no bins at all
     return lo, hi
+
+
+def _layout_counts(prep: FieldPrep, lat: Lattice, min_k: int) -> list[tuple[int, int, int]]:
+    """(k, entries, bins) of the bins of k = min_k, 2 min_k, ... bricks a side, up to one
+    bin, from one pass over the vertices: floor(floor(y) / m) = floor(y / m), so each coarser
+    layout's ranges are the finest's divided by m = k / min_k. The finest is taken with the
+    coarsest bins' margin and far edge, so no count is under the layout's own (build_bins's
+    entry budget holds)."""
+    nb = np.asarray(lat.bricks, dtype=np.int64)
+    ks = [min_k]
+    while not np.all(-(-nb // ks[-1]) == 1):
+        ks.append(2 * ks[-1])
+    big = ks[-1] * lat.brick_size
+    dims0 = -(-nb // min_k)
+    lo0, hi0 = _bin_ranges(prep, min_k * lat.brick_size, dims0, margin_size=big,
+                           extent=-(-nb // ks[-1]) * big)
+    none = np.any(hi0 < lo0, axis=1)
+    out = []
+    for k in ks:
+        m = k // min_k
+        counts = np.prod(hi0 // m - lo0 // m + 1, axis=1)
+        counts[none] = 0
+        out.append((k, int(counts.sum()), int(np.prod(-(-nb // k)))))
+    return out
 
 
 def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None, min_k: int = 1) -> Bins:
@@ -291,19 +321,14 @@ def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None, min_k: int =
         # infinite-support field puts every vertex in every bin). Take the coarsest bins whose
         # average list is within 25% of the shortest one the entry budget allows.
         cands = []
-        kk = min_k
-        while True:
-            dims, _, _, _, counts = layout(kk)
-            entries, nbins = int(counts.sum()), int(np.prod(dims))
+        layouts = _layout_counts(prep, lat, min_k)
+        for kk, entries, nbins in layouts:
             # at most LANES - 1 columns of padding per bin that lists anything
             padded = entries + min(nbins, entries) * (LANES - 1)
             if padded <= MAX_BIN_ENTRIES and nbins <= MAX_BINS:
                 cands.append((kk, entries / nbins))
-            if np.all(dims == 1):
-                break
-            kk *= 2
         if not cands:
-            cands = [(kk, 0.0)]
+            cands = [(layouts[-1][0], 0.0)]
         best = min(mean for _, mean in cands)
         k = max(kk for kk, mean in cands if mean <= 1.25 * best + 1e-9)
     dims, size, lo, hi, counts = layout(k)
@@ -325,8 +350,10 @@ def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None, min_k: int =
     bz = lo32[vid, 2] + row // ey
     bin_id = (bz * i32(dims[1]) + by) * i32(dims[0]) + bx
     # vid is non-decreasing here, so a stable sort on the bin keeps each bin's list in vertex
-    # order (what a lexsort on (vid, bin_id) gives, at a fraction of its cost)
-    order = np.argsort(bin_id, kind="stable")
+    # order (what a lexsort on (vid, bin_id) gives, at a fraction of its cost); numpy's stable
+    # sort of 16-bit keys is a radix sort, 2-4x faster than of 32-bit ones
+    keys = bin_id.astype(np.uint16) if nbins <= 1 << 16 else bin_id
+    order = np.argsort(keys, kind="stable")
     bin_id, vid = bin_id[order], vid[order]
     per_bin = np.bincount(bin_id, minlength=nbins)
     first_entry = np.cumsum(per_bin) - per_bin
@@ -342,8 +369,13 @@ def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None, min_k: int =
     per_vtx[:, 4] = prep.strength
     # float32 of a huge q_cut would overflow to inf: fine, it only means "no cut".
     per_vtx[:, 5] = np.minimum(prep.q_cut, 3.0e38)
-    chunks = np.zeros((int(start[-1]), 6, LANES), dtype=np.float32)
-    chunks[col // LANES, :, col % LANES] = per_vtx[vid]
+    # one flat scatter per row: entry e's value of row f goes to chunk col // LANES, row f,
+    # lane col % LANES
+    chunks = np.zeros(int(start[-1]) * 6 * LANES, dtype=np.float32)
+    at = (col // LANES) * (6 * LANES) + col % LANES
+    for f, values in enumerate(per_vtx.T):
+        chunks[at + f * LANES] = values[vid]
+    chunks = chunks.reshape(-1, 6, LANES)
     return Bins(
         start=start.astype(np.int32),
         chunks=chunks,
