@@ -371,11 +371,11 @@ def build_bins(prep: FieldPrep, lat: Lattice, k: int | None = None, min_k: int =
     per_vtx[:, 5] = np.minimum(prep.q_cut, 3.0e38)
     # one flat scatter per row: entry e's value of row f goes to chunk col // LANES, row f,
     # lane col % LANES
-    chunks = np.zeros(int(start[-1]) * 6 * LANES, dtype=np.float32)
+    flat = np.zeros(int(start[-1]) * 6 * LANES, dtype=np.float32)
     at = (col // LANES) * (6 * LANES) + col % LANES
     for f, values in enumerate(per_vtx.T):
-        chunks[at + f * LANES] = values[vid]
-    chunks = chunks.reshape(-1, 6, LANES)
+        flat[at + f * LANES] = values[vid]
+    chunks = flat.reshape(-1, 6, LANES)
     return Bins(
         start=start.astype(np.int32),
         chunks=chunks,
