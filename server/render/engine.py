@@ -147,7 +147,7 @@ class Renderer:
             spec = KernelSpec.for_scene(scene)
             built = self.dev.programs.get(spec)
             stats: FrameStats = {}
-            bound, res = self._bound(scene, spec, built, cancel, None, stats)
+            bound, res, _ = self._bound(scene, spec, built, cancel, None, stats)
             ready = Preparation(self.dev, scene, spec, built, cancel).run(stats, bound, res)
             self.dev.forget_events()
             return ready.prep, ready.grid
@@ -180,8 +180,8 @@ class Renderer:
         stats["kernel_spec"] = ",".join(spec.defines())
         stats["build_s"] = time.perf_counter() - t_start
         cam = scene.camera
-        bound, res = self._bound(scene, spec, built, cancel, field, stats)
-        key = prepared_key(scene, res)
+        bound, res, bkey = self._bound(scene, spec, built, cancel, field, stats)
+        key = prepared_key(scene, res, bkey)
         ready = self._prepared.get(key)
         stats["grid_cached"] = ready is not None
         if ready is None:
@@ -217,10 +217,11 @@ class Renderer:
         cancel: Callable[[], bool] | None,
         field: P.FieldPrep | None,
         stats: FrameStats,
-    ) -> tuple[P.FieldPrep, int]:
+    ) -> tuple[P.FieldPrep, int, str]:
         """Stage 1's bound on the surface (kept per field content, as many as prepared
-        fields) and the grid resolution this frame's camera gives on it (lattice.py's
-        grid_resolution), recorded in ``stats`` (field_s: the bound's time, 0 when kept)."""
+        fields), the grid resolution this frame's camera gives on it (lattice.py's
+        grid_resolution), recorded in ``stats`` (field_s: the bound's time, 0 when kept), and
+        the bound's content key (grid.bound_key)."""
         t = time.perf_counter()
         bkey = bound_key(scene)
         bound = self._bounds.get(bkey)
@@ -237,7 +238,7 @@ class Renderer:
         stats["resolution"], stats["resolution_from"] = res, why
         if px > 0:
             stats["footprint_px"] = round(px, 1)
-        return bound, res
+        return bound, res, bkey
 
     def _keep(self, key: str, ready: Prepared) -> None:
         """Caches a prepared field, dropping the least recently used past the bounds (the

@@ -124,16 +124,18 @@ def bound_key(scene: Scene) -> str:
     return h.hexdigest()
 
 
-def prepared_key(scene: Scene, resolution: int) -> str:
-    """Content key of what :class:`Prepared` depends on: the bound's content (:func:`bound_key`)
-    and the render settings that shape the grid and the bins, with the resolution the frame
-    resolved (lattice.grid_resolution: 'auto' follows the camera, so two cameras of one rung
-    share the grid), never the camera itself or the channels."""
+def prepared_key(scene: Scene, resolution: int, bkey: str | None = None) -> str:
+    """Content key of what :class:`Prepared` depends on: the bound's content (:func:`bound_key`,
+    or ``bkey`` where the caller has it: it hashes every vertex) and the render settings that
+    shape the grid and the bins, with the resolution the frame resolved
+    (lattice.grid_resolution: 'auto' follows the camera, so two cameras of one rung share the
+    grid), never the camera itself or the channels."""
     rs = scene.render
     # the lattice (and so the bins) follows the resolution whatever the method
     grid = rs.grid.model_dump(exclude={"substeps", "resolution", "cell_pixels"})
     tail = repr((rs.method == "grid", grid, resolution)).encode()
-    return hashlib.sha256(bound_key(scene).encode() + tail).hexdigest()
+    bkey = bound_key(scene) if bkey is None else bkey
+    return hashlib.sha256(bkey.encode() + tail).hexdigest()
 
 
 def field_args(
