@@ -175,13 +175,13 @@ __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const 
     int end = fld.bin_start[bin + 1];
     for (int j = fld.bin_start[bin]; j < end; ++j) {
         __global const float *ch = fld.chunks + (size_t)j * IM_CHUNK_FLOATS;
-        im_lanes_t w = im_vload_lanes(0, ch + 3 * IM_LANES);
-        im_lanes_t cut = im_vload_lanes(0, ch + 5 * IM_LANES);
-        im_lanes_t ey = p0.y - im_vload_lanes(0, ch + IM_LANES);
-        im_lanes_t ez = p0.z - im_vload_lanes(0, ch + 2 * IM_LANES);
+        im_lanes_t w = im_chunk_row(ch, 3);
+        im_lanes_t cut = im_chunk_row(ch, 5);
+        im_lanes_t ey = p0.y - im_chunk_row(ch, 1);
+        im_lanes_t ez = p0.z - im_chunk_row(ch, 2);
         im_lanes_t qyz = (ey * ey + ez * ez) * w;
         if (!im_lanes_any(qyz < cut)) continue;
-        im_lanes_t vx = im_vload_lanes(0, ch), s = im_vload_lanes(0, ch + 4 * IM_LANES);
+        im_lanes_t vx = im_chunk_row(ch, 0), s = im_chunk_row(ch, 4);
         for (int i = 0; i < E; ++i) {
             im_lanes_t ex = convert_float(base.x + i) * cell - vx;
             im_lanes_t q = qyz + ex * ex * w;

@@ -79,11 +79,11 @@ inline float im_density(const im_field_t *fld, float3 p)
     im_lanes_t sum = (im_lanes_t)(0.0f);
     for (int j = fld->bin_start[bin]; j < end; ++j) {
         __global const float *c = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
-        im_lanes_t ex = p.x - im_vload_lanes(0, c), ey = p.y - im_vload_lanes(0, c + IM_LANES);
-        im_lanes_t ez = p.z - im_vload_lanes(0, c + 2 * IM_LANES);
-        im_lanes_t q = (ex * ex + ey * ey + ez * ez) * im_vload_lanes(0, c + 3 * IM_LANES);
-        im_lanes_t term = im_vload_lanes(0, c + 4 * IM_LANES) * im_k_lanes(q, fld->sharpness);
-        sum += q < im_vload_lanes(0, c + 5 * IM_LANES) ? term : (im_lanes_t)(0.0f);
+        im_lanes_t ex = p.x - im_chunk_row(c, 0), ey = p.y - im_chunk_row(c, 1);
+        im_lanes_t ez = p.z - im_chunk_row(c, 2);
+        im_lanes_t q = (ex * ex + ey * ey + ez * ez) * im_chunk_row(c, 3);
+        im_lanes_t term = im_chunk_row(c, 4) * im_k_lanes(q, fld->sharpness);
+        sum += q < im_chunk_row(c, 5) ? term : (im_lanes_t)(0.0f);
     }
     return im_lanes_sum(sum);
 }
@@ -96,12 +96,12 @@ inline float im_density_grad(const im_field_t *fld, float3 p, float3 *grad)
     im_lanes_t sum = (im_lanes_t)(0.0f), gx = sum, gy = sum, gz = sum;
     for (int j = fld->bin_start[bin]; j < end; ++j) {
         __global const float *c = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
-        im_lanes_t ex = p.x - im_vload_lanes(0, c), ey = p.y - im_vload_lanes(0, c + IM_LANES);
-        im_lanes_t ez = p.z - im_vload_lanes(0, c + 2 * IM_LANES);
-        im_lanes_t w = im_vload_lanes(0, c + 3 * IM_LANES);
-        im_lanes_t s = im_vload_lanes(0, c + 4 * IM_LANES);
+        im_lanes_t ex = p.x - im_chunk_row(c, 0), ey = p.y - im_chunk_row(c, 1);
+        im_lanes_t ez = p.z - im_chunk_row(c, 2);
+        im_lanes_t w = im_chunk_row(c, 3);
+        im_lanes_t s = im_chunk_row(c, 4);
         im_lanes_t q = (ex * ex + ey * ey + ez * ez) * w;
-        im_lanes_int_t in = q < im_vload_lanes(0, c + 5 * IM_LANES);
+        im_lanes_int_t in = q < im_chunk_row(c, 5);
         im_lanes_t zero = (im_lanes_t)(0.0f);
         sum += in ? s * im_k_lanes(q, fld->sharpness) : zero;
         im_lanes_t dg = in ? s * im_dk_lanes(q, fld->sharpness) * 2.0f * w : zero;

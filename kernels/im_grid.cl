@@ -21,12 +21,12 @@ inline float2 im_box_bounds(const im_field_t *fld, int bin, float3 blo, float3 b
     for (int j = fld->bin_start[bin]; j < end; ++j) {
         __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
         im_lanes_t fx, fy, fz;
-        im_lanes_t nx = im_lanes_gap2(im_vload_lanes(0, ch), blo.x, bhi.x, &fx);
-        im_lanes_t ny = im_lanes_gap2(im_vload_lanes(0, ch + IM_LANES), blo.y, bhi.y, &fy);
-        im_lanes_t nz = im_lanes_gap2(im_vload_lanes(0, ch + 2 * IM_LANES), blo.z, bhi.z, &fz);
-        im_lanes_t w = im_vload_lanes(0, ch + 3 * IM_LANES);
-        im_lanes_t s = im_vload_lanes(0, ch + 4 * IM_LANES);
-        im_lanes_t cut = im_vload_lanes(0, ch + 5 * IM_LANES);
+        im_lanes_t nx = im_lanes_gap2(im_chunk_row(ch, 0), blo.x, bhi.x, &fx);
+        im_lanes_t ny = im_lanes_gap2(im_chunk_row(ch, 1), blo.y, bhi.y, &fy);
+        im_lanes_t nz = im_lanes_gap2(im_chunk_row(ch, 2), blo.z, bhi.z, &fz);
+        im_lanes_t w = im_chunk_row(ch, 3);
+        im_lanes_t s = im_chunk_row(ch, 4);
+        im_lanes_t cut = im_chunk_row(ch, 5);
         im_lanes_t qn = (nx + ny + nz) * w, qf = (fx + fy + fz) * w;
         im_lanes_t kn = qn < cut ? im_k_lanes(qn, fld->sharpness) : zero;
         im_lanes_t kf = qf < cut ? im_k_lanes(qf, fld->sharpness) : zero;
@@ -51,11 +51,11 @@ inline void im_block_cell_bounds(const im_field_t *fld, int bin, float3 blo, flo
     int end = fld->bin_start[bin + 1];
     for (int j = fld->bin_start[bin]; j < end; ++j) {
         __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
-        im_lanes_t x = im_vload_lanes(0, ch), y = im_vload_lanes(0, ch + IM_LANES);
-        im_lanes_t z = im_vload_lanes(0, ch + 2 * IM_LANES);
-        im_lanes_t w = im_vload_lanes(0, ch + 3 * IM_LANES);
-        im_lanes_t s = im_vload_lanes(0, ch + 4 * IM_LANES);
-        im_lanes_t cut = im_vload_lanes(0, ch + 5 * IM_LANES);
+        im_lanes_t x = im_chunk_row(ch, 0), y = im_chunk_row(ch, 1);
+        im_lanes_t z = im_chunk_row(ch, 2);
+        im_lanes_t w = im_chunk_row(ch, 3);
+        im_lanes_t s = im_chunk_row(ch, 4);
+        im_lanes_t cut = im_chunk_row(ch, 5);
         /* per axis, the nearest (n) and farthest (f) squared distances to each half */
         im_lanes_t fx0, fx1, fy0, fy1, fz0, fz1;
         im_lanes_t nx0 = im_lanes_gap2(x, blo.x, mid.x, &fx0);

@@ -62,17 +62,15 @@ inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, floa
          * does is dropped in one vector test, the others' terms are bounded one by one */
         __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
         im_lanes_t fx, fy, fz;
-        im_lanes_t nx = im_lanes_gap2(im_vload_lanes(0, ch), blo.x, bhi.x, &fx);
-        im_lanes_t ny = im_lanes_gap2(im_vload_lanes(0, ch + IM_LANES), blo.y, bhi.y, &fy);
-        im_lanes_t nz = im_lanes_gap2(im_vload_lanes(0, ch + 2 * IM_LANES), blo.z, bhi.z, &fz);
-        im_lanes_t w = im_vload_lanes(0, ch + 3 * IM_LANES);
-        im_lanes_t cut = im_vload_lanes(0, ch + 5 * IM_LANES);
+        im_lanes_t nx = im_lanes_gap2(im_chunk_row(ch, 0), blo.x, bhi.x, &fx);
+        im_lanes_t ny = im_lanes_gap2(im_chunk_row(ch, 1), blo.y, bhi.y, &fy);
+        im_lanes_t nz = im_lanes_gap2(im_chunk_row(ch, 2), blo.z, bhi.z, &fz);
+        im_lanes_t w = im_chunk_row(ch, 3);
+        im_lanes_t cut = im_chunk_row(ch, 5);
         im_lanes_t vqn = (nx + ny + nz) * w, vqf = fmin((fx + fy + fz) * w, cut);
         if (!im_lanes_any(vqn < cut))
             continue;
-        float qns[IM_LANES], qfs[IM_LANES];
-        im_vstore_lanes(vqn, 0, qns);
-        im_vstore_lanes(vqf, 0, qfs);
+        const float *qns = (const float *)&vqn, *qfs = (const float *)&vqf;
         for (int l = 0; l < IM_LANES; ++l) {
             float qn = qns[l], qf = qfs[l];
             if (qn >= ch[5 * IM_LANES + l])

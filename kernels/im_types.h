@@ -7,19 +7,17 @@
 #if IM_LANES == 4
 typedef float4 im_lanes_t;
 typedef int4 im_lanes_int_t;
-#define im_vload_lanes vload4
-#define im_vstore_lanes vstore4
 #elif IM_LANES == 8
 typedef float8 im_lanes_t;
 typedef int8 im_lanes_int_t;
-#define im_vload_lanes vload8
-#define im_vstore_lanes vstore8
 #else
 typedef float16 im_lanes_t;
 typedef int16 im_lanes_int_t;
-#define im_vload_lanes vload16
-#define im_vstore_lanes vstore16
 #endif
+/* Row r of the bin chunk whose first float is at c (see im_field_t): IM_LANES floats at a
+ * multiple of their own size from the buffer's base (a chunk is 6 such vectors), so one plain
+ * vector load (vloadn would be an out-of-line call on PoCL). */
+#define im_chunk_row(c, r) (((__global const im_lanes_t *)(c))[r])
 
 /* The binned base mesh: bins tile the grid box; bin b lists, contiguously, a copy of every
  * vertex whose (tail-cut) support overlaps it, in chunks of IM_LANES vertices (the last one
