@@ -251,11 +251,6 @@ class Bins:
         """Host (and device) bytes of the two arrays."""
         return self.start.nbytes + self.chunks.nbytes
 
-    def vertices(self, b: int) -> np.ndarray:
-        """Bin b's list, padding left out: (n, 6) float32 rows of x, y, z, 1/R^2, s, q_cut."""
-        rows = self.chunks[self.start[b] : self.start[b + 1]].transpose(0, 2, 1).reshape(-1, 6)
-        return rows[rows[:, 5] > 0]
-
 
 def _bin_ranges(
     prep: FieldPrep, size: float, dims: np.ndarray, margin_size: float | None = None,
