@@ -105,7 +105,9 @@ def test_a_full_job_store_answers_507_then_recovers(client: TestClient) -> None:
     conn.execute("PRAGMA max_page_count = 1073741823")  # room again
     r = client.post("/v1/jobs", json=big)
     assert r.status_code == 201, r.text[:300]  # the failed transaction did not wedge the store
-    assert _health(client) == {**_health(client), "status": "ok", "problems": []}
+    # one snapshot: the job just queued is being worked, so two would differ in its counts
+    health = _health(client)
+    assert health["status"] == "ok" and health["problems"] == [], health
     assert client.delete(f"/v1/jobs/{r.json()['id']}").status_code == 204
 
 
