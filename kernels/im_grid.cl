@@ -11,6 +11,20 @@ inline im_lanes_t im_lanes_gap2(im_lanes_t x, float lo, float hi, im_lanes_t *fa
     return n * n;
 }
 
+/* q of each vertex of the bin chunk at ch at the nearest point of the box [blo, bhi] (*qf: at
+ * the farthest). */
+inline im_lanes_t im_chunk_box_q(__global const float *ch, float3 blo, float3 bhi,
+                                 im_lanes_t *qf)
+{
+    im_lanes_t fx, fy, fz;
+    im_lanes_t nx = im_lanes_gap2(im_chunk_row(ch, 0), blo.x, bhi.x, &fx);
+    im_lanes_t ny = im_lanes_gap2(im_chunk_row(ch, 1), blo.y, bhi.y, &fy);
+    im_lanes_t nz = im_lanes_gap2(im_chunk_row(ch, 2), blo.z, bhi.z, &fz);
+    im_lanes_t w = im_chunk_row(ch, 3);
+    *qf = (fx + fy + fz) * w;
+    return (nx + ny + nz) * w;
+}
+
 /* Bounds (lo, hi) of D over the box [blo, bhi], a chunk of the bin at a time. Each term is
  * bounded by k at the nearest and the farthest point of the box (k decreases in q); negative
  * strengths swap the roles. */
@@ -20,14 +34,8 @@ inline float2 im_box_bounds(const im_field_t *fld, int bin, float3 blo, float3 b
     int end = fld->bin_start[bin + 1];
     for (int j = fld->bin_start[bin]; j < end; ++j) {
         __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
-        im_lanes_t fx, fy, fz;
-        im_lanes_t nx = im_lanes_gap2(im_chunk_row(ch, 0), blo.x, bhi.x, &fx);
-        im_lanes_t ny = im_lanes_gap2(im_chunk_row(ch, 1), blo.y, bhi.y, &fy);
-        im_lanes_t nz = im_lanes_gap2(im_chunk_row(ch, 2), blo.z, bhi.z, &fz);
-        im_lanes_t w = im_chunk_row(ch, 3);
-        im_lanes_t s = im_chunk_row(ch, 4);
-        im_lanes_t cut = im_chunk_row(ch, 5);
-        im_lanes_t qn = (nx + ny + nz) * w, qf = (fx + fy + fz) * w;
+        im_lanes_t qf, qn = im_chunk_box_q(ch, blo, bhi, &qf);
+        im_lanes_t s = im_chunk_row(ch, 4), cut = im_chunk_row(ch, 5);
         im_lanes_t kn = qn < cut ? im_k_lanes(qn, fld->sharpness) : zero;
         im_lanes_t kf = qf < cut ? im_k_lanes(qf, fld->sharpness) : zero;
         im_lanes_int_t pos = s >= 0.0f;

@@ -3,43 +3,41 @@
  * Used by the "segment" method on the whole ray, and by the grid's no-miss mode in the cells
  * whose corners agree but whose bound admits a crossing. */
 
-/* Per falloff, as expressions of qn <= qf (floats or im_lanes_t) and b:
- *
- * IM_DK_SQRTQ_BOUND: max over q in [qn, qf] of |k'(q)| sqrt(q), bounded by per-falloff shape:
- * |dk/dt| of one term along a unit ray is |k'(q)| |dq/dt| <= |k'(q)| 2 sqrt(q) sqrt(1/R^2).
- * linear: k = 1 - sqrt(q), so |k'| sqrt(q) = 1/2; inverse_square: q^-1.5 decreases; soft,
- * wyvill and blinn: |k'| decreases in q.
- *
- * IM_D2K_BOUND: max over q in [qn, qf] of 2 q |k''(q)| + |k'(q)|: with q(t) = |o + t d - v|^2
- * / R^2 along a unit ray, |d2/dt2 k(q(t))| = |k'' q'^2 + k' q''| <= (2 / R^2)(2 q |k''| + |k'|)
- * since q'^2 <= 4 q / R^2 and q'' = 2 / R^2; soft's is (1 - q)(3 + 9 q), largest at q = 1/3;
- * wyvill's (22 + 34 q - 36 q^2) / 9, largest at q = 17/36; blinn's b exp(-b q)(1 + 2 b q),
- * largest at q = 1 / (2 b); inverse_square's 5 / q^2. INFINITY where the slope of a term can
- * jump (linear's centre and rim, inverse_square's floor): no second-order bound there. */
+/* max over q in [qn, qf] of |k'(q)| sqrt(q), bounded by per-falloff shape: |dk/dt| of one term
+ * along a unit ray is |k'(q)| |dq/dt| <= |k'(q)| 2 sqrt(q) sqrt(1/R^2). */
+inline float im_dk_sqrtq_bound(float qn, float qf, float b)
+{
 #if IM_FALLOFF == IM_FALLOFF_LINEAR
-#define IM_DK_SQRTQ_BOUND(qn, qf, b) 0.5f
-#define IM_D2K_BOUND(qn, qf, b, T) ((T)(INFINITY))
+    return 0.5f; /* k = 1 - sqrt(q): |k'| sqrt(q) = 1/2 */
 #elif IM_FALLOFF == IM_FALLOFF_INVERSE_SQUARE
-#define IM_DK_SQRTQ_BOUND(qn, qf, b) (rsqrt(fmax(qn, IM_Q_FLOOR)) / fmax(qn, IM_Q_FLOOR))
-#define IM_D2K_BOUND(qn, qf, b, T) ((qn) > IM_Q_FLOOR ? 5.0f / ((qn) * (qn)) : (T)(INFINITY))
+    float q = fmax(qn, IM_Q_FLOOR);
+    return rsqrt(q) / q; /* q^-1.5 decreases */
 #else
-#define IM_DK_SQRTQ_BOUND(qn, qf, b) (fabs(IM_DK_OF(qn, b)) * sqrt(qf))
-#if IM_FALLOFF == IM_FALLOFF_SOFT
-#define IM_D2K_AT(q, b) ((1.0f - (q)) * (3.0f + 9.0f * (q)))
-#define IM_D2K_PEAK(b) (1.0f / 3.0f)
-#elif IM_FALLOFF == IM_FALLOFF_WYVILL
-#define IM_D2K_AT(q, b) ((22.0f + (q) * (34.0f - 36.0f * (q))) * (1.0f / 9.0f))
-#define IM_D2K_PEAK(b) (17.0f / 36.0f)
-#else
-#define IM_D2K_AT(q, b) ((b) * exp(-(b) * (q)) * (1.0f + 2.0f * (b) * (q)))
-#define IM_D2K_PEAK(b) (0.5f / (b))
+    return fabs(im_dk(qn, b)) * sqrt(qf); /* |k'| decreases in q for soft, wyvill, blinn */
 #endif
-/* the peak clamped into [qn, qf] */
-#define IM_D2K_BOUND(qn, qf, b, T) IM_D2K_AT(fmin(fmax(qn, IM_D2K_PEAK(b)), qf), b)
-#endif
+}
 
-inline float im_dk_sqrtq_bound(float qn, float qf, float b) { return IM_DK_SQRTQ_BOUND(qn, qf, b); }
-inline float im_d2k_bound(float qn, float qf, float b) { return IM_D2K_BOUND(qn, qf, b, float); }
+/* max over q in [qn, qf] of 2 q |k''(q)| + |k'(q)|: with q(t) = |o + t d - v|^2 / R^2 along a
+ * unit ray, |d2/dt2 k(q(t))| = |k'' q'^2 + k' q''| <= (2 / R^2)(2 q |k''| + |k'|) since
+ * q'^2 <= 4 q / R^2 and q'' = 2 / R^2. INFINITY where the slope of a term can jump (linear's
+ * centre and rim, inverse_square's floor): no second-order bound there. */
+inline float im_d2k_bound(float qn, float qf, float b)
+{
+#if IM_FALLOFF == IM_FALLOFF_LINEAR
+    return INFINITY;
+#elif IM_FALLOFF == IM_FALLOFF_SOFT
+    float q = clamp(1.0f / 3.0f, qn, qf); /* (1 - q)(3 + 9 q), largest at q = 1/3 */
+    return (1.0f - q) * (3.0f + 9.0f * q);
+#elif IM_FALLOFF == IM_FALLOFF_WYVILL
+    float q = clamp(17.0f / 36.0f, qn, qf); /* (22 + 34 q - 36 q^2) / 9 */
+    return (22.0f + q * (34.0f - 36.0f * q)) * (1.0f / 9.0f);
+#elif IM_FALLOFF == IM_FALLOFF_BLINN
+    float q = clamp(0.5f / b, qn, qf); /* b exp(-b q)(1 + 2 b q), largest at q = 1 / (2 b) */
+    return b * exp(-b * q) * (1.0f + 2.0f * b * q);
+#else
+    return qn > IM_Q_FLOOR ? 5.0f / (qn * qn) : INFINITY; /* 5 / q^2 */
+#endif
+}
 
 /* Bounds of F along the unit ray r over [t0, t1], from the vertices of `bin` (the segment lies
  * in that bin): x, a Lipschitz bound (|F'| <= x), y, a bound on |F''| (INFINITY where none
@@ -61,13 +59,8 @@ inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, floa
         /* most of a bin's terms do not reach a short segment: a chunk none of whose terms
          * does is dropped in one vector test, the others' terms are bounded one by one */
         __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
-        im_lanes_t fx, fy, fz;
-        im_lanes_t nx = im_lanes_gap2(im_chunk_row(ch, 0), blo.x, bhi.x, &fx);
-        im_lanes_t ny = im_lanes_gap2(im_chunk_row(ch, 1), blo.y, bhi.y, &fy);
-        im_lanes_t nz = im_lanes_gap2(im_chunk_row(ch, 2), blo.z, bhi.z, &fz);
-        im_lanes_t w = im_chunk_row(ch, 3);
-        im_lanes_t cut = im_chunk_row(ch, 5);
-        im_lanes_t vqn = (nx + ny + nz) * w, vqf = fmin((fx + fy + fz) * w, cut);
+        im_lanes_t vqf, vqn = im_chunk_box_q(ch, blo, bhi, &vqf), cut = im_chunk_row(ch, 5);
+        vqf = fmin(vqf, cut);
         if (!im_lanes_any(vqn < cut))
             continue;
         const float *qns = (const float *)&vqn, *qfs = (const float *)&vqf;
@@ -76,8 +69,8 @@ inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, floa
             if (qn >= ch[5 * IM_LANES + l])
                 continue;
             float s = fabs(ch[4 * IM_LANES + l]), wl = ch[3 * IM_LANES + l];
-            lam += s * 2.0f * sqrt(wl) * IM_DK_SQRTQ_BOUND(qn, qf, sh);
-            m2 += s * 2.0f * wl * IM_D2K_BOUND(qn, qf, sh, float);
+            lam += s * 2.0f * sqrt(wl) * im_dk_sqrtq_bound(qn, qf, sh);
+            m2 += s * 2.0f * wl * im_d2k_bound(qn, qf, sh);
 #if IM_NOISE
             dmax += s * im_k(qn, sh);
 #endif
