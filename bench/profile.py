@@ -48,9 +48,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("scene", type=Path)
     ap.add_argument("--method", choices=["grid", "march", "segment"])
-    ap.add_argument("--no-miss", action=argparse.BooleanOptionalAction, default=None,
-                    help="grid: the no-miss mode (--no-no-miss: the interpolant alone; default: "
-                    "the scene's, on unless it says otherwise)")
+    # two flags for one setting: argparse's BooleanOptionalAction reads any flag spelled
+    # "--no-..." as False, so "--no-miss" itself would turn the mode off
+    ap.add_argument("--no-miss", dest="no_miss", action="store_const", const=True, default=None,
+                    help="grid: the no-miss mode (default: the scene's, 'auto' unless it says "
+                    "otherwise)")
+    ap.add_argument("--interpolant-only", dest="no_miss", action="store_const", const=False,
+                    help="grid: without the no-miss mode (the corners' interpolant alone)")
     ap.add_argument("--resolution", type=int)
     ap.add_argument("--width", type=int)
     ap.add_argument("--height", type=int)
