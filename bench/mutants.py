@@ -226,6 +226,15 @@ MUTANTS: list[Mutant] = [
         why="im_newton_root: Newton's point is taken for F's root without the sign change "
         "that confirms it, so a spurious crossing of the interpolant becomes a hit",
     ),
+    Mutant(
+        name="cleared-cell-error-too-small",
+        file="kernels/im_entry.cl",
+        original="float err = 0.375f * h * h * m2 * 1.001f;",
+        replacement="float err = 0.01f * h * h * m2 * 1.001f;",
+        tests=("tests/kernels/test_bounds.py::test_no_miss_cleared_cells_keep_their_sign",),
+        why="im_cell_keeps_sign: an interpolation error bound 37x too small clears cells "
+        "next to the surface where F crosses T, so the no-miss mode never traces them",
+    ),
 ]
 
 

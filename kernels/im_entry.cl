@@ -264,14 +264,40 @@ inline float im_enter_side(const im_field_t *fld, im_ray_t r, float t, int side,
 }
 
 #if IM_NO_MISS
+#if IM_FALLOFF != IM_FALLOFF_LINEAR
+/* Whether F - T keeps the sign of the cell's corners (g, all of one sign) over the whole cell
+ * of edge h, given |d2F/dx_a^2| <= m2 on it along each axis: the trilinear interpolant of the
+ * corners is a convex combination of them, so it is at least min |g| from T, and F differs from
+ * it by at most (h^2 / 8) (3 m2) (linear interpolation's error, once per axis). Near a smooth
+ * surface this clears the cells the first-order bounds cannot (their D interval alone straddles
+ * T within a cell or two of it). Slack: 1e-4 T and 2e-5 of the corners' F for their float32
+ * rounding. */
+inline int im_cell_keeps_sign(__global const float *c, int base, float h, float m2,
+                              float threshold)
+{
+    const int E = IM_BRICK + 1;
+    float gmin = INFINITY, fmax_abs = 0.0f;
+    for (int q = 0; q < 8; ++q) {
+        float g = c[base + (q & 1) + ((q >> 1) & 1) * E + ((q >> 2) & 1) * E * E];
+        gmin = fmin(gmin, fabs(g));
+        fmax_abs = fmax(fmax_abs, fabs(g + threshold));
+    }
+    float err = 0.375f * h * h * m2 * 1.001f;
+    return err + 1e-4f * threshold + 2e-5f * fmax_abs < gmin;
+}
+#endif
+
 /* The no-miss mode's test, one work-item per 2x2x2 block of cells of the kept bricks: a cell
  * that is not alive but whose conservative bound on F admits a crossing (im_classify == 2)
  * gets its "maybe" bit. The block's own bound is tried first: where it already rules a
- * crossing out, so do its cells' (each cell's box lies in the block's), and none is tested;
- * otherwise one more pass over the bin bounds all eight cells (im_block_cell_bounds). */
+ * crossing out, so do its cells' (each cell's box lies in the block's), and none is tested.
+ * Then the second-order test (im_cell_keeps_sign, with the block's curvature bound) clears the
+ * cells next to a smooth surface, and one more pass over the bin bounds the eight cells
+ * (im_block_cell_bounds) for what is left. */
 __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const int n,
                              const float cell, const int bin_bricks, const float nlo,
-                             const float nhi, __global uint *masks)
+                             const float nhi, __global const float *corners,
+                             __global uint *masks)
 {
     int gid = get_global_id(0);
     const int H = IM_BRICK / 2, blocks = H * H * H;
@@ -293,6 +319,20 @@ __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const i
     float3 blo = convert_float3(b.xyz * IM_BRICK + bl) * cell;
     if (im_classify(im_box_bounds(&fld, bin, blo, blo + 2.0f * cell), nlo, nhi, threshold) != 2)
         return;
+#if IM_FALLOFF != IM_FALLOFF_LINEAR
+    float m2 = im_box_slope_bounds(&fld, bin, blo, blo + 2.0f * cell, 1.0f).y;
+    if (m2 < INFINITY) {
+        __global const float *c = corners + (size_t)k * IM_BRICK_CORNERS;
+        const int E = IM_BRICK + 1;
+        for (int q = 0; q < 8; ++q) {
+            int3 lc = bl + (int3)(q & 1, (q >> 1) & 1, (q >> 2) & 1);
+            if (((todo >> q) & 1) &&
+                im_cell_keeps_sign(c, (lc.z * E + lc.y) * E + lc.x, cell, m2, threshold))
+                todo &= ~(1 << q);
+        }
+        if (todo == 0) return;
+    }
+#endif
     float lo[8], hi[8];
     im_block_cell_bounds(&fld, bin, blo, cell, lo, hi);
     for (int q = 0; q < 8; ++q) {

@@ -39,16 +39,16 @@ inline float im_d2k_bound(float qn, float qf, float b)
 #endif
 }
 
-/* Bounds of F along the unit ray r over [t0, t1], from the vertices of `bin` (the segment lies
- * in that bin): x, a Lipschitz bound (|F'| <= x), y, a bound on |F''| (INFINITY where none
- * holds). Each term is bounded over the segment's bounding box: its slope by its steepest
- * value, the density by the box bounds of im_box_bounds; with noise F = D N gives
- * |F'| <= |D'| max|N| + max|D| |N'| and |F''| <= |D''| max|N| + 2 |D'| |N'| + max|D| |N''|.
- * Relative slack 1e-4 (1e-3 on F'') covers float32 rounding. */
-inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, float t0, float t1)
+/* Bounds of F over the box [blo, bhi] along any unit direction d with |d|_1 <= l1, from the
+ * vertices of `bin` (the box lies in that bin): x, a Lipschitz bound (|F'| <= x), y, a bound on
+ * |F''| (INFINITY where none holds). Each term's slope is bounded by its steepest value over
+ * the box, the density by the box bounds of im_box_bounds; with noise F = D N gives
+ * |F'| <= |D'| max|N| + max|D| |N'| and |F''| <= |D''| max|N| + 2 |D'| |N'| + max|D| |N''|
+ * (N's bounds along d grow with |d|_1: l1 = 1 along an axis). Relative slack 1e-4 (1e-3 on
+ * F'') covers float32 rounding. */
+inline float2 im_box_slope_bounds(const im_field_t *fld, int bin, float3 blo, float3 bhi,
+                                  float l1)
 {
-    float3 a = im_at(r, t0), c = im_at(r, t1);
-    float3 blo = fmin(a, c), bhi = fmax(a, c);
     float lam = 0.0f, m2 = 0.0f;
 #if IM_NOISE
     float dmax = 0.0f;
@@ -77,8 +77,6 @@ inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, floa
         }
     }
 #if IM_NOISE
-    float3 ad = fabs(r.d);
-    float l1 = ad.x + ad.y + ad.z;
     float n1 = fld->noise_lip.y * l1;
     float n2 = fld->noise_lip.z + fld->noise_lip.w * fmax(l1 * l1 - 1.0f, 0.0f);
     float nmax = fld->noise_lip.x;
@@ -86,6 +84,14 @@ inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, floa
     lam = lam * nmax + dmax * n1;
 #endif
     return (float2)(lam * 1.0001f, m2 * 1.001f);
+}
+
+/* im_box_slope_bounds along the unit ray r over [t0, t1] (the segment lies in `bin`), on the
+ * segment's bounding box. */
+inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, float t0, float t1)
+{
+    float3 a = im_at(r, t0), c = im_at(r, t1), ad = fabs(r.d);
+    return im_box_slope_bounds(fld, bin, fmin(a, c), fmax(a, c), ad.x + ad.y + ad.z);
 }
 
 /* The longest h such that g cannot reach 0 on [t, t + h] given g and its slope at t and

@@ -474,6 +474,7 @@ class Preparation:
                     np.int32(bins.bin_bricks),
                     np.float32(prep.noise_range[0]),
                     np.float32(prep.noise_range[1]),
+                    corners_dev,
                     masks_dev,
                 )
                 masks = dev.read(np.empty((k, sets, MASK_WORDS), dtype=np.uint32), masks_dev)

@@ -477,3 +477,66 @@ def test_tightened_box_holds_every_point_above_threshold(renderer, name):
     )
     # and it did tighten (else the test shows nothing about the tightening)
     assert np.prod(tight.box_hi) < 0.9 * np.prod(prep0.box_hi)
+
+
+#: scenes of the no-miss test's cleared cells (linear has no second-order bound: no such test)
+CLEARED_SCENES = [n for n in SCENES if not n.startswith("linear")]
+#: near-surface cells checked per scene, and samples per cell: a lattice and random points
+CLEARED_CELLS = 600
+CLEARED_RANDOM = 40
+
+
+@pytest.mark.parametrize("name", CLEARED_SCENES)
+def test_no_miss_cleared_cells_keep_their_sign(renderer, name):
+    """im_maybe_cells leaves a cell that is not alive unmarked only when F provably keeps its
+    corners' side of T over the whole cell: its box bound, or the second-order test (the
+    corners' margin against the trilinear interpolation error of the block's curvature bound).
+    Dense float64 samples of the cells next to the surface (those sharing a corner with an
+    alive cell, where the second-order test does the clearing) never leave that side."""
+    from isomarch.server.render.spec import BRICK, MASK_WORDS
+
+    base = SCENES[name]()
+    T = base.field.threshold
+    scene = base.model_copy(update={"render": base.render.model_copy(update={
+        "grid": base.render.grid.model_copy(update={"resolution": 40, "no_miss": True})})})
+    prep, grid = renderer.prepare_grid(scene)
+    assert grid is not None and grid.masks_dev is not None
+    k = grid.kept.shape[0]
+    E = BRICK + 1
+    corners = np.empty((k, E, E, E), np.float32)  # z, y, x
+    cl.enqueue_copy(renderer.queue, corners, grid.corners_dev)
+    masks = np.empty((k, 3, MASK_WORDS), np.uint32)
+    cl.enqueue_copy(renderer.queue, masks, grid.masks_dev)
+    ncell = BRICK**3
+    bits = np.unpackbits(masks.view(np.uint8), axis=-1, bitorder="little")[..., :ncell]
+    alive = bits[:, 0].reshape(k, BRICK, BRICK, BRICK).astype(bool)  # z, y, x
+    maybe = bits[:, 2].reshape(k, BRICK, BRICK, BRICK).astype(bool)
+    # cells sharing a corner with an alive cell of the same brick
+    pad = np.pad(alive, ((0, 0), (1, 1), (1, 1), (1, 1)))
+    near = np.zeros_like(alive)
+    for dz in range(3):
+        for dy in range(3):
+            for dx in range(3):
+                near |= pad[:, dz:dz + BRICK, dy:dy + BRICK, dx:dx + BRICK]
+    cleared = np.argwhere(near & ~alive & ~maybe)
+    assert cleared.shape[0] > 20, f"only {cleared.shape[0]} cleared cells next to the surface"
+    rng = np.random.default_rng(zlib.crc32(b"cleared" + name.encode()))
+    pick = cleared[rng.choice(cleared.shape[0], min(CLEARED_CELLS, cleared.shape[0]),
+                              replace=False)]
+    kb, z, y, x = pick.T
+    cell = grid.lattice.cell
+    lo = (grid.kept[kb] * BRICK + np.stack([x, y, z], 1)).astype(np.float64) * cell
+    g = np.linspace(0.0, 1.0, 5)
+    lat = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    frac = np.concatenate([np.broadcast_to(lat, (len(pick), *lat.shape)),
+                           rng.uniform(0, 1, (len(pick), CLEARED_RANDOM, 3))], axis=1)
+    pts = lo[:, None] + frac * cell
+    f = sampled_field(scene, prep, pts, noise=scene.field.noise is not None)
+    inside = corners[kb, z, y, x] > 0.0
+    tol = 2e-5 * np.abs(f).max(1) + 1e-4 * T
+    wrong = np.where(inside, T - f.min(1), f.max(1) - T) > tol
+    assert not wrong.any(), (
+        f"{wrong.sum()} of {len(pick)} cleared cells cross T; first: brick "
+        f"{grid.kept[kb[wrong][0]].tolist()} cell {[x[wrong][0], y[wrong][0], z[wrong][0]]}, "
+        f"inside {inside[wrong][0]}, samples F - T in [{f[wrong][0].min() - T}, "
+        f"{f[wrong][0].max() - T}]")
