@@ -14,11 +14,15 @@ and gross pixels are each no larger than the grid's is the one compared; if none
 sweep reaches them all, the last one measured is reported and the ratio is marked as a lower
 bound.
 
-The reference is rendered on the full frame when that is affordable. Its cost is measured
-first on every 16th and every 8th pixel; where the full frame would take longer than
-``--ref-budget`` seconds the comparison uses every s-th pixel of every s-th row, with the
-smallest s that fits (the reference's rays are then exactly those pixels' rays of the full
-camera), and the output says so and how many pixels each figure rests on.
+Segment tracing (``method: "segment"``, no misses by construction) is timed on the same
+scenes, with its errors, as the direct-ray-tracing peer the grid must also beat.
+
+Every figure is counted on the full frame against the float64 reference (a sampled frame can
+hide a wrong pixel). The reference of a scene is kept in ``bench/results/tmp/references``,
+keyed by the scene document and the reference's code, so only the first run pays for it (the
+inverse_square cloud's takes minutes). ``--ref-budget S`` instead compares on every s-th pixel
+of every s-th row, with the smallest s whose reference is estimated (from every 16th and every
+8th pixel) to fit S seconds; the output says how many pixels each figure rests on.
 
 Timing is the same for both methods: one untimed warm-up run (PoCL builds work-group functions
 at first launch), then ``--repeat`` timed runs, median wall time. A scene whose grid warm-up
@@ -33,11 +37,13 @@ the same OpenCL device.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import statistics
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import ClassVar
 
 import numpy as np
@@ -88,6 +94,34 @@ def nth(n: int) -> str:
 def strided(arr: np.ndarray, stride: int) -> np.ndarray:
     o = stride // 2
     return arr[o::stride, o::stride]
+
+
+#: full-frame references kept between runs (gitignored), keyed by the scene and the code that
+#: renders them
+REF_CACHE = Path(__file__).resolve().parent / "results" / "tmp" / "references"
+
+
+def _reference_key(doc: dict) -> str:
+    here = Path(__file__).resolve().parent.parent / "server" / "render"
+    h = hashlib.sha256(json.dumps(doc, sort_keys=True).encode())
+    for name in ("reference.py", "scene.py", "noise.py"):
+        h.update((here / name).read_bytes())
+    return h.hexdigest()[:24]
+
+
+def full_reference(doc: dict):
+    """The full-frame reference and the seconds it took to render (0.0 when it came from
+    REF_CACHE: a rerun of the bench does not pay for it again)."""
+    path = REF_CACHE / f"{_reference_key(doc)}.npz"
+    if path.exists():
+        z = np.load(path)
+        return SimpleNamespace(hit=z["hit"], t=z["t"], depth=z["depth"]), 0.0
+    ref, secs = reference(doc, 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, hit=ref.hit, t=ref.t, depth=ref.depth)
+    tmp.replace(path)
+    return ref, secs
 
 
 def reference(doc: dict, stride: int):
@@ -189,17 +223,21 @@ def _e(e: dict) -> str:
 def bench_scene(renderer: Renderer, name: str, doc: dict, args) -> dict:
     w, h = doc["camera"]["width"], doc["camera"]["height"]
     size = report.load_suite().support_diagonal(doc)
-    stride, probe = choose_stride(doc, args.ref_budget)
-    ref, ref_s = reference(doc, stride)
+    if args.ref_budget is None:
+        stride, probe = 1, {}
+        ref, ref_s = full_reference(doc)
+    else:
+        stride, probe = choose_stride(doc, args.ref_budget)
+        ref, ref_s = reference(doc, stride)
     npx = int(ref.hit.size)
     if stride == 1:
-        where = f"full frame ({npx} pixels)"
+        where = f"full frame ({npx} pixels{'; kept from an earlier run' if not ref_s else ''})"
     else:
         where = (f"every {nth(stride)} pixel of every {nth(stride)} row ({npx} of {w * h} pixels): "
                  f"the full-frame reference is estimated at {probe['estimated_full_s']:.0f} s, "
                  f"over the {args.ref_budget:g} s budget")
-    print(f"  {name}: reference {ref_s:.1f}s (estimated {probe['estimated_s']:.1f}s) on the "
-          f"{where}", flush=True)
+    est = f" (estimated {probe['estimated_s']:.1f}s)" if probe else ""
+    print(f"  {name}: reference {ref_s:.1f}s{est} on the {where}", flush=True)
 
     grid_scene = with_render(doc, method="grid")
     gwarm = warm_up(renderer, grid_scene)
@@ -235,6 +273,15 @@ def bench_scene(renderer: Renderer, name: str, doc: dict, args) -> dict:
         "march": [],
         "match_on": ["coverage", "depth_p99", "gross_pixels"],
     }
+    sscene = with_render(doc, method="segment")
+    swarm = warm_up(renderer, sscene)
+    sframe, st = timed_runs(renderer, sscene, repeat)
+    serr = frame_errors(sframe, ref, stride, size)
+    row["segment"] = {"warmup_s": swarm, **st, "error": serr,
+                      "grid_errors_at_or_below": matches(gerr, serr)}
+    row["segment_over_grid"] = st["total_s"] / gt["total_s"]
+    print(f"  {name}: segment {st['total_s']:.2f}s ({row['segment_over_grid']:.2f}x the grid); "
+          f"{_e(serr)}", flush=True)
     chosen, prev, last = None, None, None
     for n in STEPS:
         if prev is not None and last is not None:
@@ -271,8 +318,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per setting (both methods)")
     ap.add_argument("--cap", type=float, default=100.0,
                     help="stop the march sweep before a run predicted to take longer (seconds)")
-    ap.add_argument("--ref-budget", type=float, default=120.0,
-                    help="seconds the reference may take per scene before it is sub-sampled")
+    ap.add_argument("--ref-budget", type=float, default=None,
+                    help="seconds the reference may take per scene before it is sub-sampled "
+                    "(default: the full frame, kept in bench/results/tmp/references for the "
+                    "next run; the inverse_square cloud's takes about 16 minutes on 2 cores, once)")
     ap.add_argument("--out", type=Path, default=None,
                     help="JSON output (default bench/results/grid.json; --quick: "
                     "bench/results/tmp/grid-quick.json)")
@@ -313,9 +362,10 @@ def main() -> None:
     print(
         "| scene | reference pixels | grid prep s | grid render s | grid total s | grid cov % "
         "| grid depth p99 | grid gross px | march steps | march s | march cov % "
-        "| march depth p99 | march gross px | march/grid |"
+        "| march depth p99 | march gross px | march/grid | segment s | segment gross px "
+        "| segment/grid |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         g, m = r["grid"], r["march_matched"]
         ge, me = g["error"], m["error"]
@@ -328,7 +378,8 @@ def main() -> None:
             f"{g['total_s']:.3f} | {100 * ge['coverage']:.4f} | {report._g(ge['depth']['p99'])} "
             f"| {ge['gross_pixels']} | {m['steps']} | {m['total_s']:.3f} | "
             f"{100 * me['coverage']:.4f} | {report._g(me['depth']['p99'])} | "
-            f"{me['gross_pixels']} | {r['speedup']:.2f}x{flag} |"
+            f"{me['gross_pixels']} | {r['speedup']:.2f}x{flag} | {r['segment']['total_s']:.3f} "
+            f"| {r['segment']['error']['gross_pixels']} | {r['segment_over_grid']:.2f}x |"
         )
     print()
     print("| scene | corners evaluated | dense corners | fraction |")
