@@ -24,8 +24,9 @@ A setting *meets the bar* when its coverage disagreement is below 0.1%, its dept
 1e-4 of the size, and it has no gross pixel (and no non-finite value).
 
 Run time is the median ``total_s`` of the frame's statistics over ``--repeat`` runs after one
-untimed warm-up run (PoCL JIT-compiles a kernel at its first launch): the same warm-up and the
-same repetitions for every setting of every method. Along each family the sweep stops once a
+untimed warm-up run (PoCL JIT-compiles a kernel at its first launch), and more runs while they
+add up to less than ``--min-time`` seconds (up to MAX_TIMED_RUNS): the same warm-up and the
+same rule for every setting of every method. Along each family the sweep stops once a
 run, or the next one's predicted time, is over ``--cap`` seconds (listed as skipped).
 
 For each case and family the report gives how many of its settings meet the bar, the fastest
@@ -329,16 +330,26 @@ def errors(channels: dict[str, np.ndarray], ref, size: float) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 
 
-def timed(renderer, scene, repeat: int, warmup: bool) -> tuple[Any, dict[str, Any]]:
+#: timed runs of one setting at most, however short its frames (--min-time)
+MAX_TIMED_RUNS = 15
+
+
+def timed(
+    renderer, scene, repeat: int, warmup: bool, min_s: float = 0.0
+) -> tuple[Any, dict[str, Any]]:
     """Renders `scene`: one untimed warm-up run (unless told not to), then `repeat` timed runs,
-    the same for every setting; returns the last frame and the medians of its statistics'
-    times."""
+    and more while they add up to less than `min_s` seconds (at most MAX_TIMED_RUNS: a frame
+    of a few milliseconds is at the mercy of the machine's load, and three of them decide
+    nothing), the same rule for every setting; returns the last frame and the medians of its
+    statistics' times."""
     if warmup:
         renderer.render(scene)
-    runs = []
-    for _ in range(repeat):
+    runs: list = []
+    spent = 0.0
+    while len(runs) < repeat or (spent < min_s and len(runs) < MAX_TIMED_RUNS):
         frame = renderer.render(scene)
         runs.append(frame.stats)
+        spent += float(frame.stats["total_s"])
     med: dict[str, Any] = {
         k: statistics.median(float(r.get(k, 0.0)) for r in runs)
         for k in ("total_s", "field_s", "prep_s", "render_s", "build_s")
@@ -433,7 +444,7 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
             }
             scene = Scene.model_validate({**doc, "render": _render_object(setting)})
             try:
-                frame, tm = timed(renderer, scene, args.repeat, not args.no_warmup)
+                frame, tm = timed(renderer, scene, args.repeat, not args.no_warmup, args.min_time)
                 row["time"] = tm
                 row["error"] = errors(frame.channels, ref, length)
                 row["error"]["off_surface_pixels"] = off_surface(frame.channels, scene, length)
@@ -707,7 +718,7 @@ def run_film(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
                                "method": setting.method, "render": setting.render_doc}
         scene = Scene.model_validate({**doc, "render": _render_object(setting)})
         try:
-            frame, tm = timed(renderer, scene, args.repeat, not args.no_warmup)
+            frame, tm = timed(renderer, scene, args.repeat, not args.no_warmup, args.min_time)
         except Exception as exc:
             row["time"] = None
             row["crash"] = f"{type(exc).__name__}: {exc}"
@@ -869,10 +880,14 @@ def _film_lines(report: dict[str, Any]) -> list[str]:
 
 def write_markdown(report: dict[str, Any], path: Path) -> None:
     m = report["meta"]
+    more = (
+        f" (more, up to {MAX_TIMED_RUNS}, while they add up to under {m['min_time_s']:g} s)"
+        if m.get("min_time_s") else ""
+    )
     timing = (
-        f"{m['repeat']} timed run(s) after one untimed warm-up run, for every setting"
+        f"{m['repeat']} timed run(s){more} after one untimed warm-up run, for every setting"
         if m["warmup"]
-        else f"{m['repeat']} run(s) without a warm-up, for every setting (first launches "
+        else f"{m['repeat']} run(s){more} without a warm-up, for every setting (first launches "
         "include PoCL's JIT)"
     )
     start, end = m["git"], m.get("git_end", m["git"])
@@ -1041,6 +1056,7 @@ def meta(renderer, args) -> dict[str, Any]:
         "command": " ".join(["bench/report.py", *sys.argv[1:]]),
         "smoke": args.smoke,
         "repeat": args.repeat,
+        "min_time_s": args.min_time,
         "warmup": not args.no_warmup,
         "cap_s": args.cap,
         "image": args.size,
@@ -1074,6 +1090,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", default=None, help="WxH of the images (default 160x90; smoke 48x27)")
     ap.add_argument("--repeat", type=int, default=None,
                     help="timed runs per setting, every setting alike (default 3; smoke 1)")
+    ap.add_argument("--min-time", type=float, default=None,
+                    help="more timed runs of a setting until they add up to this many seconds, "
+                    f"at most {MAX_TIMED_RUNS} (default 0.2; smoke 0)")
     ap.add_argument("--no-warmup", action="store_true",
                     help="no untimed warm-up run (smoke default; times then include PoCL's JIT)")
     ap.add_argument("--cap", type=float, default=None,
@@ -1094,8 +1113,10 @@ def main(argv: list[str] | None = None) -> int:
         args.no_warmup = True
         args.cap = args.cap or 30.0  # first runs include the JIT: no cap on a few settings
         args.film_size = args.film_size or "x".join(map(str, SMOKE_FILM))
+        args.min_time = 0.0 if args.min_time is None else args.min_time
     args.size = args.size or "160x90"
     args.repeat = args.repeat or 3
+    args.min_time = 0.2 if args.min_time is None else args.min_time
     args.cap = args.cap or 8.0
     size = _size(args.size)
 

@@ -34,7 +34,7 @@ def test_smoke_report_writes_png_md_json(tmp_path):
     assert meta["smoke"] is True
     assert meta["bar"] == {"depth_p99": 1e-4, "coverage": 1e-3, "gross_pixels": 0,
                            "gross_depth": 1e-3}
-    assert meta["warmup"] is False and meta["repeat"] == 1
+    assert meta["warmup"] is False and meta["repeat"] == 1 and meta["min_time_s"] == 0.0
     _check_families(meta)
 
     assert report["cases"], "no case was rendered"
