@@ -229,11 +229,22 @@ MUTANTS: list[Mutant] = [
     Mutant(
         name="cleared-cell-error-too-small",
         file="kernels/im_entry.cl",
-        original="float err = 0.375f * h * h * m2 * 1.001f;",
-        replacement="float err = 0.01f * h * h * m2 * 1.001f;",
+        original="float s = 0.375f * h * h * 1.001f;",
+        replacement="float s = 0.01f * h * h * 1.001f;",
         tests=("tests/kernels/test_bounds.py::test_no_miss_cleared_cells_keep_their_sign",),
-        why="im_cell_keeps_sign: an interpolation error bound 37x too small clears cells "
-        "next to the surface where F crosses T, so the no-miss mode never traces them",
+        why="im_interpolation_error: a bound 37x too small clears cells next to the surface "
+        "where F crosses T (and lets rays skip alive cells), so the no-miss mode never traces "
+        "them",
+    ),
+    Mutant(
+        name="curvature-soft-core-too-shallow",
+        file="kernels/im_segment.cl",
+        original="return (float2)(-3.0f * (1.0f - qn) * (1.0f - qn),",
+        replacement="return (float2)(-0.3f * (1.0f - qn) * (1.0f - qn),",
+        tests=("tests/kernels/test_bounds.py::"
+               "test_axis_curvature_bounds_hold_every_second_difference",),
+        why="im_d2k_axis_bounds: soft's concave core bounded 10x too shallow, so F may rise "
+        "further above the interpolant than the no-miss tests allow",
     ),
 ]
 

@@ -117,6 +117,13 @@
 
 /* Mask sets per stored brick: alive, inside, and in the no-miss mode maybe. */
 #define IM_MASK_SETS (2 + IM_NO_MISS)
+/* 2x2x2 blocks of cells per brick. In the no-miss mode a brick's masks are followed by two
+ * floats per block (as their bits): how far the trilinear interpolant of F's corners can fall
+ * below F, then above it, over the block's cells (INFINITY: not known), which lets a ray skip an
+ * alive or maybe cell whose interpolant stays further than that from T. */
+#define IM_BLOCKS ((IM_BRICK / 2) * (IM_BRICK / 2) * (IM_BRICK / 2))
+/* 32-bit words per stored brick of the masks buffer */
+#define IM_MASK_STRIDE (IM_MASK_SETS * IM_MASK_WORDS + IM_NO_MISS * 2 * IM_BLOCKS)
 /* No-miss mode: the smallest segment-tracing step in a maybe cell, in cells, and the most steps
  * one cell may take (a grazing ray samples every IM_NO_MISS_STEP cells at worst). */
 #define IM_NO_MISS_STEP (1.0f / 256.0f)

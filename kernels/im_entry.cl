@@ -201,17 +201,17 @@ __kernel void im_eval_corners(IM_FIELD_ARGS, __global const int4 *bricks, const 
 }
 
 /* Per kept brick k: alive[k] = 1 when its corners are not all of one sign, else the side of T
- * they are all on (0: outside, 2: inside). masks holds IM_MASK_SETS * IM_MASK_WORDS words per
- * brick, one bit per cell: first "alive" (the cell's 8 corners differ in sign), then "inside"
- * (its first corner is > 0: for a cell that is not alive, the side of T of all of it), then, in
- * the no-miss mode, "maybe" (set by im_maybe_cells). */
+ * they are all on (0: outside, 2: inside). masks holds IM_MASK_STRIDE words per brick: one bit
+ * per cell, first "alive" (the cell's 8 corners differ in sign), then "inside" (its first corner
+ * is > 0: for a cell that is not alive, the side of T of all of it), then, in the no-miss mode,
+ * "maybe", and the blocks' interpolation error bounds (both set by im_maybe_cells). */
 __kernel void im_alive_bricks(__global const float *corners, const int n, __global uchar *alive,
                               __global uint *masks)
 {
     int k = get_global_id(0);
     if (k >= n) return;
     __global const float *c = corners + (size_t)k * IM_BRICK_CORNERS;
-    __global uint *m = masks + (size_t)k * IM_MASK_SETS * IM_MASK_WORDS;
+    __global uint *m = masks + (size_t)k * IM_MASK_STRIDE;
     const int E = IM_BRICK + 1;
     uint any = 0, all_in = ~0u;
     for (int w = 0; w < IM_MASK_WORDS; ++w) {
@@ -236,6 +236,10 @@ __kernel void im_alive_bricks(__global const float *corners, const int n, __glob
 #endif
         any |= bits;
     }
+#if IM_NO_MISS
+    for (int b = 0; b < 2 * IM_BLOCKS; ++b)
+        m[IM_MASK_SETS * IM_MASK_WORDS + b] = as_uint(INFINITY);
+#endif
     alive[k] = any != 0 ? 1 : (all_in ? 2 : 0);
 }
 
@@ -265,25 +269,50 @@ inline float im_enter_side(const im_field_t *fld, im_ray_t r, float t, int side,
 
 #if IM_NO_MISS
 #if IM_FALLOFF != IM_FALLOFF_LINEAR
-/* Whether F - T keeps the sign of the cell's corners (g, all of one sign) over the whole cell
- * of edge h, given |d2F/dx_a^2| <= m2 on it along each axis: the trilinear interpolant of the
- * corners is a convex combination of them, so it is at least min |g| from T, and F differs from
- * it by at most (h^2 / 8) (3 m2) (linear interpolation's error, once per axis). Near a smooth
- * surface this clears the cells the first-order bounds cannot (their D interval alone straddles
- * T within a cell or two of it). Slack: 1e-4 T and 2e-5 of the corners' F for their float32
- * rounding. */
-inline int im_cell_keeps_sign(__global const float *c, int base, float h, float m2,
-                              float threshold)
+/* How far F can be from the trilinear interpolant of a cell's corners over the cell of edge h,
+ * given lo <= d2F/dx_a^2 <= hi there along each axis (curv, from im_box_curvature): along one
+ * axis linear interpolation's error is F - I = -F''(xi) (x - a)(b - x) / 2, once per axis, so x:
+ * how far F can rise above the interpolant, (3 h^2 / 8) max(-lo, 0); y: how far it can drop
+ * below it, (3 h^2 / 8) max(hi, 0). INFINITY where a bound is not finite (or NaN). */
+inline float2 im_interpolation_error(float h, float2 curv)
+{
+    float s = 0.375f * h * h * 1.001f;
+    float rise = curv.x < 0.0f ? -s * curv.x : (curv.x >= 0.0f ? 0.0f : INFINITY);
+    float drop = curv.y > 0.0f ? s * curv.y : (curv.y <= 0.0f ? 0.0f : INFINITY);
+    return (float2)(rise, drop);
+}
+
+/* The float32 rounding of a cell's corners (g = F - T) and of their interpolant: 1e-4 T and
+ * 2e-5 of the corners' F. */
+inline float im_corner_slack(const float c[8], float threshold)
+{
+    float fmax_abs = 0.0f;
+    for (int q = 0; q < 8; ++q)
+        fmax_abs = fmax(fmax_abs, fabs(c[q] + threshold));
+    return 1e-4f * threshold + 2e-5f * fmax_abs;
+}
+
+/* The 8 corner values (x fastest) of the cell whose first corner is at base of a brick's
+ * corners. */
+inline void im_cell_corners(__global const float *bc, int base, float c[8])
 {
     const int E = IM_BRICK + 1;
-    float gmin = INFINITY, fmax_abs = 0.0f;
-    for (int q = 0; q < 8; ++q) {
-        float g = c[base + (q & 1) + ((q >> 1) & 1) * E + ((q >> 2) & 1) * E * E];
-        gmin = fmin(gmin, fabs(g));
-        fmax_abs = fmax(fmax_abs, fabs(g + threshold));
-    }
-    float err = 0.375f * h * h * m2 * 1.001f;
-    return err + 1e-4f * threshold + 2e-5f * fmax_abs < gmin;
+    for (int q = 0; q < 8; ++q)
+        c[q] = bc[base + (q & 1) + ((q >> 1) & 1) * E + ((q >> 2) & 1) * E * E];
+}
+
+/* Whether F - T keeps the sign of the cell's corners (c, all of one sign) over the whole cell,
+ * F rising at most err.x above their interpolant and dropping at most err.y below it there
+ * (im_interpolation_error): the interpolant is a convex combination of the corners, so it is at
+ * least min |c| from T. Near a smooth surface this clears the cells the first-order bounds
+ * cannot (their D interval alone straddles T within a cell or two of it). */
+inline int im_cell_keeps_sign(const float c[8], float2 err, float threshold)
+{
+    float gmin = INFINITY;
+    for (int q = 0; q < 8; ++q)
+        gmin = fmin(gmin, fabs(c[q]));
+    float e = c[0] > 0.0f ? err.y : err.x;
+    return e + im_corner_slack(c, threshold) < gmin;
 }
 #endif
 
@@ -291,9 +320,10 @@ inline int im_cell_keeps_sign(__global const float *c, int base, float h, float 
  * that is not alive but whose conservative bound on F admits a crossing (im_classify == 2)
  * gets its "maybe" bit. The block's own bound is tried first: where it already rules a
  * crossing out, so do its cells' (each cell's box lies in the block's), and none is tested.
- * Then the second-order test (im_cell_keeps_sign, with the block's curvature bound) clears the
- * cells next to a smooth surface, and one more pass over the bin bounds the eight cells
- * (im_block_cell_bounds) for what is left. */
+ * Then the block's interpolation error bound (from its curvature bound; stored after the masks
+ * for the render) clears, by the second-order test of im_cell_keeps_sign, the cells next to a
+ * smooth surface, and one more pass over the bin bounds the eight cells (im_block_cell_bounds)
+ * for what is left. */
 __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const int n,
                              const float cell, const int bin_bricks, const float nlo,
                              const float nhi, __global const float *corners,
@@ -304,7 +334,7 @@ __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const i
     if (gid >= n * blocks) return;
     IM_FIELD_FILL(fld);
     int k = gid / blocks, bi = gid % blocks;
-    __global uint *m = masks + (size_t)k * IM_MASK_SETS * IM_MASK_WORDS;
+    __global uint *m = masks + (size_t)k * IM_MASK_STRIDE;
     int3 bl = 2 * (int3)(bi % H, (bi / H) % H, bi / (H * H));
     int todo = 0; /* bit q: cell q of the block is not alive (alive: the interpolant has it) */
     for (int q = 0; q < 8; ++q) {
@@ -313,26 +343,32 @@ __kernel void im_maybe_cells(IM_FIELD_ARGS, __global const int4 *bricks, const i
         if (!((m[li >> 5] >> (li & 31)) & 1u))
             todo |= 1 << q;
     }
-    if (todo == 0) return;
+    /* a block of alive cells only still gets its error bound, for the render */
     int4 b = bricks[k];
     int bin = im_box_bin(&fld, b.xyz, bin_bricks);
     float3 blo = convert_float3(b.xyz * IM_BRICK + bl) * cell;
     if (im_classify(im_box_bounds(&fld, bin, blo, blo + 2.0f * cell), nlo, nhi, threshold) != 2)
         return;
 #if IM_FALLOFF != IM_FALLOFF_LINEAR
-    float m2 = im_box_slope_bounds(&fld, bin, blo, blo + 2.0f * cell, 1.0f).y;
-    if (m2 < INFINITY) {
-        __global const float *c = corners + (size_t)k * IM_BRICK_CORNERS;
+    float2 err = im_interpolation_error(
+        cell, im_box_curvature(&fld, bin, blo, blo + 2.0f * cell, nlo, nhi));
+    /* for the render's cells: how far F may rise above the interpolant, then fall below it */
+    m[IM_MASK_SETS * IM_MASK_WORDS + 2 * bi] = as_uint(err.x);
+    m[IM_MASK_SETS * IM_MASK_WORDS + 2 * bi + 1] = as_uint(err.y);
+    if (err.x < INFINITY || err.y < INFINITY) {
+        __global const float *bc = corners + (size_t)k * IM_BRICK_CORNERS;
         const int E = IM_BRICK + 1;
         for (int q = 0; q < 8; ++q) {
             int3 lc = bl + (int3)(q & 1, (q >> 1) & 1, (q >> 2) & 1);
-            if (((todo >> q) & 1) &&
-                im_cell_keeps_sign(c, (lc.z * E + lc.y) * E + lc.x, cell, m2, threshold))
+            float c[8];
+            if (!((todo >> q) & 1)) continue;
+            im_cell_corners(bc, (lc.z * E + lc.y) * E + lc.x, c);
+            if (im_cell_keeps_sign(c, err, threshold))
                 todo &= ~(1 << q);
         }
-        if (todo == 0) return;
     }
 #endif
+    if (todo == 0) return;
     float lo[8], hi[8];
     im_block_cell_bounds(&fld, bin, blo, cell, lo, hi);
     for (int q = 0; q < 8; ++q) {
@@ -452,9 +488,39 @@ inline float im_grid_brick(const im_field_t *fld, im_ray_t r, const im_dda_t *bd
             } else {
                 /* alive or maybe: F itself, with Lipschitz-safe steps; the ray's
                  * side is F's own, proven at every cell it passed */
-                hit = im_grid_trace(fld, r, cd.t, tc_out, tb_out, in, seg,
-                                    cell, t0, refine_iters, gn, cost);
-                if (hit >= 0.0f) break;
+                float ta = cd.t;
+#if IM_FALLOFF != IM_FALLOFF_LINEAR
+                const int H = IM_BRICK / 2;
+                /* outside (in = 0) F may rise above the interpolant, inside fall below */
+                float err = *in < 0 ? INFINITY
+                          : as_float(bm[IM_MASK_SETS * IM_MASK_WORDS +
+                                        2 * (((l.z / 2) * H + l.y / 2) * H + l.x / 2) + *in]);
+                if (err < INFINITY) {
+                    /* F is within err (and the corners' rounding) of the interpolant:
+                     * until the interpolant comes that close to T, F stays on the
+                     * ray's side; a ray that never does skips the cell */
+                    const int E = IM_BRICK + 1;
+                    float c[8];
+                    im_cell_corners(bc, (l.z * E + l.y) * E + l.x, c);
+                    float e = err + im_corner_slack(c, fld->threshold);
+                    float3 clow = convert_float3(cd.cell) * cell;
+                    float3 ua = clamp((im_at(r, cd.t) - clow) * inv_cell, 0.0f, 1.0f);
+                    float3 ub = clamp((im_at(r, tc_out) - clow) * inv_cell, 0.0f, 1.0f);
+                    float4 k = im_cell_cubic(c, ua, ub);
+                    k.x += *in ? -e : e;
+                    float after, near, gap;
+                    float x = im_cubic_first_root(k, *in, 0.0f, bisect_iters, &after, &near,
+                                                  &gap);
+                    /* the root is bracketed to 2^-bisect_iters of the segment */
+                    ta = x < 0.0f ? INFINITY
+                                  : mix(cd.t, tc_out, fmax(x - ldexp(1.0f, -bisect_iters), 0.0f));
+                }
+#endif
+                if (ta < tc_out) {
+                    hit = im_grid_trace(fld, r, ta, tc_out, tb_out, in, seg,
+                                        cell, t0, refine_iters, gn, cost);
+                    if (hit >= 0.0f) break;
+                }
             }
 #else
             if (bm[li >> 5] & bit) {
@@ -557,7 +623,7 @@ __kernel void im_render_grid(IM_FIELD_ARGS, IM_CAMERA_ARGS, const float cell, co
                     } else if (tb_out > bd.t) {
                         hit = im_grid_brick(&fld, r, &bd, tb_out,
                                             corners + (size_t)slot * IM_BRICK_CORNERS,
-                                            masks + (size_t)slot * IM_MASK_SETS * IM_MASK_WORDS,
+                                            masks + (size_t)slot * IM_MASK_STRIDE,
                                             cell, t0, bisect_iters, refine_iters, &in, &seg,
                                             &gn, &cost);
                     }

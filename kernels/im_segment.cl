@@ -86,6 +86,76 @@ inline float2 im_box_slope_bounds(const im_field_t *fld, int bin, float3 blo, fl
     return (float2)(lam * 1.0001f, m2 * 1.001f);
 }
 
+#if IM_NO_MISS && IM_FALLOFF != IM_FALLOFF_LINEAR
+/* One-sided bounds of one term's second derivative along an axis, d2k/dx_a^2 = 2 w k'(q) +
+ * 4 w^2 d_a^2 k''(q) with 0 <= w d_a^2 <= q, over q in [qn, qf], per unit 2 w: k'' >= 0 for
+ * every falloff here (on the support), so it lies in [min k', max (k' + 2 q k'')]. x: the lower
+ * bound, y: the upper; INFINITY where inverse_square's floor is reached. */
+inline float2 im_d2k_axis_bounds(float qn, float qf, float b)
+{
+#if IM_FALLOFF == IM_FALLOFF_SOFT
+    float q = clamp(0.6f, qn, qf); /* (1 - q)(15 q - 3), largest at q = 0.6 */
+    return (float2)(-3.0f * (1.0f - qn) * (1.0f - qn), (1.0f - q) * (15.0f * q - 3.0f));
+#elif IM_FALLOFF == IM_FALLOFF_WYVILL
+    float q = clamp(0.85f, qn, qf); /* (-22 + 102 q - 60 q^2) / 9, largest at q = 0.85 */
+    return (float2)(-22.0f / 9.0f + qn * (34.0f / 9.0f - qn * (12.0f / 9.0f)),
+                    (-22.0f + q * (102.0f - 60.0f * q)) * (1.0f / 9.0f));
+#elif IM_FALLOFF == IM_FALLOFF_BLINN
+    float q = clamp(1.5f / b, qn, qf); /* b exp(-b q)(2 b q - 1), largest at q = 3 / (2 b) */
+    return (float2)(-b * exp(-b * qn), b * exp(-b * q) * (2.0f * b * q - 1.0f));
+#else
+    if (!(qn > IM_Q_FLOOR)) return (float2)(-INFINITY, INFINITY);
+    return (float2)(-1.0f / (qn * qn), 3.0f / (qn * qn)); /* k' = -1/q^2, k' + 2q k'' = 3/q^2 */
+#endif
+}
+
+/* Bounds (lo, hi) of d2F/dx_a^2 over the box [blo, bhi], for every axis a, from the vertices of
+ * `bin`: each term by im_d2k_axis_bounds (negative strengths swap its two bounds); with noise
+ * F = D N gives F'' = D'' N + 2 D' N' + D N'', with N in [nlo, nhi] and the slope and
+ * curvature bounds of im_box_slope_bounds for the rest. Relative slack 1e-3. The trilinear
+ * interpolant of F's corners exceeds F by at most (h^2 / 8) hi per axis and falls short of it
+ * by at most (h^2 / 8) (-lo): one-sided, so a cell beside a surface made of the convex tails of
+ * its terms is not charged their concave cores, nor the reverse. */
+inline float2 im_box_curvature(const im_field_t *fld, int bin, float3 blo, float3 bhi,
+                               float nlo, float nhi)
+{
+    float lo = 0.0f, hi = 0.0f;
+#if IM_NOISE
+    float lam = 0.0f, dmax = 0.0f;
+#endif
+    float sh = fld->sharpness;
+    int end = fld->bin_start[bin + 1];
+    for (int j = fld->bin_start[bin]; j < end; ++j) {
+        __global const float *ch = fld->chunks + (size_t)j * IM_CHUNK_FLOATS;
+        im_lanes_t vqf, vqn = im_chunk_box_q(ch, blo, bhi, &vqf), cut = im_chunk_row(ch, 5);
+        vqf = fmin(vqf, cut);
+        if (!im_lanes_any(vqn < cut))
+            continue;
+        const float *qns = (const float *)&vqn, *qfs = (const float *)&vqf;
+        for (int l = 0; l < IM_LANES; ++l) {
+            float qn = qns[l], qf = qfs[l];
+            if (qn >= ch[5 * IM_LANES + l])
+                continue;
+            float s = ch[4 * IM_LANES + l], w2 = 2.0f * ch[3 * IM_LANES + l];
+            float2 d = im_d2k_axis_bounds(qn, qf, sh) * w2;
+            lo += s >= 0.0f ? s * d.x : s * d.y;
+            hi += s >= 0.0f ? s * d.y : s * d.x;
+#if IM_NOISE
+            lam += fabs(s) * sqrt(2.0f * w2) * im_dk_sqrtq_bound(qn, qf, sh);
+            dmax += fabs(s) * im_k(qn, sh);
+#endif
+        }
+    }
+#if IM_NOISE
+    float a = lo * nlo, b = lo * nhi, c = hi * nlo, e = hi * nhi;
+    float rest = 2.0f * lam * fld->noise_lip.y + dmax * fld->noise_lip.z;
+    lo = fmin(fmin(a, b), fmin(c, e)) - rest;
+    hi = fmax(fmax(a, b), fmax(c, e)) + rest;
+#endif
+    return (float2)(lo - 1e-3f * fabs(lo), hi + 1e-3f * fabs(hi));
+}
+#endif
+
 /* im_box_slope_bounds along the unit ray r over [t0, t1] (the segment lies in `bin`), on the
  * segment's bounding box. */
 inline float2 im_segment_bounds(const im_field_t *fld, int bin, im_ray_t r, float t0, float t1)

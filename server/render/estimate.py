@@ -18,7 +18,7 @@ import numpy as np
 from . import prep as P
 from .lattice import LADDER_STEPS, world_lattice
 from .scene import Scene
-from .spec import BRICK, LANES, MASK_WORDS, KernelSpec
+from .spec import BRICK, LANES, KernelSpec, mask_stride
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,7 @@ def memory_bound(scene: Scene, spec: KernelSpec, vertices: int) -> int:
     # brick table, bin offsets, and twice the bins: the front's coarser levels have their own
     mem = bricks * 4 + (bricks + 1) * 4 + 2 * entries * 24
     if spec.method == "grid":
-        mem += bricks * ((BRICK + 1) ** 3 * 4 + 3 * MASK_WORDS * 4 + 1 + 16)
+        mem += bricks * ((BRICK + 1) ** 3 * 4 + mask_stride(True) * 4 + 1 + 16)
     w, h = scene.camera.width, scene.camera.height
     per_ray = 4 * (4 + 1 + 4 * (spec.normals + spec.positions) + spec.distance + spec.cost)
     mem += w * h * per_ray + 8  # the pixel pass's outputs and its placeholder sample list

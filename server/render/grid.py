@@ -26,7 +26,7 @@ from .lattice import world_lattice
 from .noise import PERLIN_CURV_AA, PERLIN_CURV_AB, PERLIN_SLOPE_BOUND
 from .program import BuiltProgram
 from .scene import Scene
-from .spec import BRICK, COARSE, MASK_WORDS, SLOT_INSIDE, SLOT_OUTSIDE, KernelSpec
+from .spec import BRICK, COARSE, MASK_WORDS, SLOT_INSIDE, SLOT_OUTSIDE, KernelSpec, mask_stride
 
 #: cells along the longest axis of the coarse lattice that tightens the surface bound
 TIGHTEN_RESOLUTION = 24
@@ -49,7 +49,9 @@ class GridState:
     visited: int  # boxes (octree) or bricks (vertex front) classified
     waves: int  # octree levels or breadth-first waves
     corners_dev: cl.Buffer | None
-    masks_dev: cl.Buffer | None  # per kept brick: alive-, inside- (and maybe-) cell bits
+    #: per kept brick, spec.mask_stride words: alive- and inside-cell bits, and in the no-miss
+    #: mode maybe-cell bits and the 2x2x2 blocks' interpolation error bounds (float32 bits)
+    masks_dev: cl.Buffer | None
 
 
 def coarse_occupancy(table: np.ndarray) -> np.ndarray:
@@ -292,7 +294,7 @@ class Preparation:
         nbytes = bins.nbytes
         if grid is not None:
             k = int(grid.kept.shape[0])
-            nbytes += k * ((BRICK + 1) ** 3 * 4 + 3 * MASK_WORDS * 4) + grid.table.nbytes
+            nbytes += k * ((BRICK + 1) ** 3 * 4 + mask_stride(True) * 4) + grid.table.nbytes
         return Prepared(prep, lat, bins, fargs, grid, nbytes)
 
     # ------------------------------------------------------------ stages 2-3: the grid
@@ -454,8 +456,8 @@ class Preparation:
                 corners_dev,
             )
             alive_dev = dev.out(k)
-            sets = 3 if self.spec.no_miss else 2
-            masks_dev = dev.out(4 * k * sets * MASK_WORDS)
+            stride = mask_stride(self.spec.no_miss)
+            masks_dev = dev.out(4 * k * stride)
             dev.launch(
                 built, "im_alive_bricks", (k,), corners_dev, np.int32(k), alive_dev, masks_dev
             )
@@ -477,8 +479,8 @@ class Preparation:
                     corners_dev,
                     masks_dev,
                 )
-                masks = dev.read(np.empty((k, sets, MASK_WORDS), dtype=np.uint32), masks_dev)
-                stored = alive | masks[:, 2, :].any(axis=1)
+                masks = dev.read(np.empty((k, stride), dtype=np.uint32), masks_dev)
+                stored = alive | masks[:, 2 * MASK_WORDS : 3 * MASK_WORDS].any(axis=1)
             ids = (kept[:, 2] * nb[1] + kept[:, 1]) * nb[0] + kept[:, 0]
             table[ids[alive8 == 2]] = SLOT_INSIDE
             table[ids[stored]] = np.nonzero(stored)[0].astype(np.int32)

@@ -29,6 +29,16 @@ BRICK = 8
 #: Bricks along each edge of a coarse cell (IM_COARSE): the occupancy level above the bricks.
 COARSE = 4
 MASK_WORDS = (BRICK**3 + 31) // 32
+#: 2x2x2 blocks of cells per brick (IM_BLOCKS): in the no-miss mode each gets two floats after
+#: the brick's masks, its one-sided interpolation error bounds.
+MASK_BLOCKS = (BRICK // 2) ** 3
+
+
+def mask_stride(no_miss: bool) -> int:
+    """32-bit words per stored brick of the grid's masks buffer (IM_MASK_STRIDE): the alive
+    and inside masks, and in the no-miss mode the maybe mask and the blocks' two error
+    bounds."""
+    return (3 * MASK_WORDS + 2 * MASK_BLOCKS) if no_miss else 2 * MASK_WORDS
 #: Vertices per chunk of a bin (IM_LANES): a point's field sums a chunk in vector arithmetic,
 #: so build_bins pads each bin's list to a multiple of it.
 LANES = 8

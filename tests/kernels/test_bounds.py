@@ -479,6 +479,77 @@ def test_tightened_box_holds_every_point_above_threshold(renderer, name):
     assert np.prod(tight.box_hi) < 0.9 * np.prod(prep0.box_hi)
 
 
+CURV_SRC = r"""
+#include "im_entry.cl"
+__kernel void t_curv(IM_FIELD_ARGS, __global const float4 *blo, __global const float4 *bhi,
+                     __global const int *bins, const int n, const float nlo, const float nhi,
+                     __global float2 *out)
+{
+    int k = get_global_id(0);
+    if (k >= n) return;
+    IM_FIELD_FILL(fld);
+    out[k] = im_box_curvature(&fld, bins[k], blo[k].xyz, bhi[k].xyz, nlo, nhi);
+}
+"""
+
+#: samples per axis line and lines per box of the curvature test
+CURV_SAMPLES = 65
+CURV_LINES = 6
+
+
+@pytest.mark.parametrize("name", [n for n in SCENES if not n.startswith("linear")])
+def test_axis_curvature_bounds_hold_every_second_difference(renderer, name):
+    """im_box_curvature's (lo, hi) holds d2F/dx_a^2 over its box for every axis a: second
+    differences of dense float64 samples of F along axis lines through random points of each
+    box (each one is F_aa somewhere in its two spacings) lie in [lo, hi], within F's float64
+    rounding over the spacing squared. The no-miss mode's second-order tests rest on it."""
+    from dataclasses import replace
+
+    scene = SCENES[name]()
+    T = scene.field.threshold
+    prep = P.prepare_field(scene)
+    bins = P.build_bins(prep, P.make_lattice(prep.box_hi, 16, 1))
+    rng = np.random.default_rng(zlib.crc32(b"curv" + name.encode()))
+    boxes = random_boxes(rng, prep, bins, BOXES // 3)
+    spec = replace(KernelSpec.for_scene(scene), no_miss=True)
+    kern = bounds_kernel(renderer, spec, CURV_SRC, "t_curv")
+    n = boxes.shape[0]
+    b4 = np.zeros((2, n, 4), np.float32)
+    b4[0, :, :3], b4[1, :, :3] = boxes[:, 0], boxes[:, 1]
+    out = np.empty((n, 2), np.float32)
+    ob = renderer.dev.out(out.nbytes)
+    nlo, nhi = prep.noise_range
+    kern(renderer.queue, (n,), None, *field_args(renderer.dev, scene, spec, prep, bins),
+         renderer.dev.buf(b4[0]), renderer.dev.buf(b4[1]), renderer.dev.buf(box_bins(bins, boxes)),
+         np.int32(n), np.float32(nlo), np.float32(nhi), ob)
+    cl.enqueue_copy(renderer.queue, out, ob)
+    lo_b, hi_b = out[:, 0].astype(np.float64), out[:, 1].astype(np.float64)
+    seen = as_the_kernel_sees_it(scene, prep)
+    lo, hi = boxes[:, 0].astype(np.float64), boxes[:, 1].astype(np.float64)
+    checked = 0
+    worst = 0.0
+    for axis in range(3):
+        start = lo[:, None] + rng.uniform(0, 1, (n, CURV_LINES, 3)) * (hi - lo)[:, None]
+        g = np.linspace(0.0, 1.0, CURV_SAMPLES)
+        pts = np.repeat(start[:, :, None, :], CURV_SAMPLES, axis=2)
+        pts[..., axis] = lo[:, None, None, axis] + g * (hi - lo)[:, None, None, axis]
+        f = field_value(pts.reshape(-1, 3) + prep.origin, seen).reshape(n, CURV_LINES, -1)
+        h = (hi - lo)[:, axis] / (CURV_SAMPLES - 1)
+        d2 = (f[..., 2:] - 2 * f[..., 1:-1] + f[..., :-2]) / h[:, None, None] ** 2
+        slack = 1e-12 * (np.abs(f).max(axis=(1, 2)) + T) / h**2
+        dmin, dmax = d2.min(axis=(1, 2)), d2.max(axis=(1, 2))
+        finite = np.isfinite(lo_b) & np.isfinite(hi_b)
+        bad = finite & ((dmin < lo_b - slack - 1e-6 * np.abs(lo_b))
+                        | (dmax > hi_b + slack + 1e-6 * np.abs(hi_b)))
+        assert not bad.any(), (
+            f"axis {axis}: {bad.sum()} of {n} boxes; first {boxes[bad][0].tolist()}: F_aa in "
+            f"[{dmin[bad][0]}, {dmax[bad][0]}], bounds [{lo_b[bad][0]}, {hi_b[bad][0]}]")
+        checked += int(finite.sum())
+        span = np.maximum(dmax - dmin, 0)[finite]
+        worst = max(worst, float(np.max(span / np.maximum(hi_b - lo_b, 1e-30)[finite])))
+    assert checked > n, "most boxes should have a finite bound"
+    assert worst > 0.01, "the bounds should not be absurdly loose either"
+
 #: scenes of the no-miss test's cleared cells (linear has no second-order bound: no such test)
 CLEARED_SCENES = [n for n in SCENES if not n.startswith("linear")]
 #: near-surface cells checked per scene, and samples per cell: a lattice and random points
@@ -493,7 +564,7 @@ def test_no_miss_cleared_cells_keep_their_sign(renderer, name):
     corners' margin against the trilinear interpolation error of the block's curvature bound).
     Dense float64 samples of the cells next to the surface (those sharing a corner with an
     alive cell, where the second-order test does the clearing) never leave that side."""
-    from isomarch.server.render.spec import BRICK, MASK_WORDS
+    from isomarch.server.render.spec import BRICK, MASK_WORDS, mask_stride
 
     base = SCENES[name]()
     T = base.field.threshold
@@ -505,8 +576,9 @@ def test_no_miss_cleared_cells_keep_their_sign(renderer, name):
     E = BRICK + 1
     corners = np.empty((k, E, E, E), np.float32)  # z, y, x
     cl.enqueue_copy(renderer.queue, corners, grid.corners_dev)
-    masks = np.empty((k, 3, MASK_WORDS), np.uint32)
-    cl.enqueue_copy(renderer.queue, masks, grid.masks_dev)
+    words = np.empty((k, mask_stride(True)), np.uint32)
+    cl.enqueue_copy(renderer.queue, words, grid.masks_dev)
+    masks = np.ascontiguousarray(words[:, : 3 * MASK_WORDS]).reshape(k, 3, MASK_WORDS)
     ncell = BRICK**3
     bits = np.unpackbits(masks.view(np.uint8), axis=-1, bitorder="little")[..., :ncell]
     alive = bits[:, 0].reshape(k, BRICK, BRICK, BRICK).astype(bool)  # z, y, x
