@@ -2012,8 +2012,8 @@ components:
             steps (segment tracing), so no crossing wider than the smallest step is missed (false: only
             the corners'' interpolant, faster where sub-cell features do not matter, and it misses them).
             ''auto'': on, except for inverse_square with more than 16 vertices, where every vertex reaches
-            every point and each safe step''s bounds sum them all (15x the interpolant''s render time
-            at 50 vertices, 37x at 1,000)'
+            every point and each safe step''s bounds sum them all (on a 1,000-vertex cloud at 1280x720,
+            2.3-3x the interpolant''s render time)'
           title: No Miss
         front:
           default: octree
