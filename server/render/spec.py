@@ -39,6 +39,8 @@ def mask_stride(no_miss: bool) -> int:
     and inside masks, and in the no-miss mode the maybe mask and the blocks' two error
     bounds."""
     return (3 * MASK_WORDS + 2 * MASK_BLOCKS) if no_miss else 2 * MASK_WORDS
+
+
 #: Vertices per chunk of a bin (IM_LANES): a point's field sums a chunk in vector arithmetic,
 #: so build_bins pads each bin's list to a multiple of it.
 LANES = 8
