@@ -30,7 +30,7 @@ takes over ``LONG_S`` seconds gets one timed run, for both methods alike. Both m
 the field through the same vertex bins, clip rays to the same bound on the surface, and run on
 the same OpenCL device.
 
-    .venv/bin/python bench/bench_grid.py            # full size (about 10 minutes on 2 cores)
+    .venv/bin/python bench/bench_grid.py            # full size (15-25 minutes on 2 cores)
     .venv/bin/python bench/bench_grid.py --quick    # 320x180, one timed run: a smoke run
 """
 
