@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -48,12 +49,33 @@ def test_case_is_a_valid_scene(case):
     assert case.scene_size() > 0
 
 
+def _same(a, b, path: str = "") -> str | None:
+    """Where two JSON values differ (None: nowhere), floats compared to 1e-12 relative: numpy's
+    random normals and powers round differently by an ulp on different CPUs (SIMD paths), and
+    the export was written on one of them."""
+    if isinstance(a, float) or isinstance(b, float):
+        ok = isinstance(a, (int, float)) and isinstance(b, (int, float)) and math.isclose(
+            a, b, rel_tol=1e-12, abs_tol=1e-300)
+        return None if ok else f"{path}: {a!r} != {b!r}"
+    if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            return f"{path}: keys {sorted(a)} != {sorted(b)}"
+        return next((d for k in a if (d := _same(a[k], b[k], f"{path}.{k}"))), None)
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return f"{path}: {len(a)} items != {len(b)}"
+        return next((d for i, (x, y) in enumerate(zip(a, b)) if (d := _same(x, y, f"{path}[{i}]"))),
+                    None)
+    return None if a == b else f"{path}: {a!r} != {b!r}"
+
+
 def test_json_export_matches_the_generator():
     exported = {p.stem: json.loads(p.read_text()) for p in (SCENES / "json").glob("*.json")}
     want = {c.name: c.doc for c in CASES if c.name not in suite.NOT_EXPORTED}
     assert set(exported) == set(want)
     for name, doc in want.items():
-        assert exported[name] == json.loads(json.dumps(doc)), name
+        diff = _same(exported[name], json.loads(json.dumps(doc)), name)
+        assert diff is None, diff
 
 
 def test_minimal_document_is_field_md_section_7():
