@@ -13,6 +13,7 @@ scale of the terms summed) and S the sum of their |s_i| (k's absolute rounding n
 from __future__ import annotations
 
 import zlib
+from dataclasses import replace
 
 import numpy as np
 import pyopencl as cl
@@ -21,7 +22,7 @@ from isomarch.server.render import prep as P
 from isomarch.server.render.grid import field_args
 from isomarch.server.render.reference import falloff_kernel, field_value
 from isomarch.server.render.scene import Scene
-from isomarch.server.render.spec import KernelSpec, kernel_dir
+from isomarch.server.render.spec import BRICK, MASK_WORDS, KernelSpec, kernel_dir, mask_stride
 
 SRC = r"""
 #include "im_entry.cl"
@@ -288,16 +289,20 @@ def term_scales(prep: P.FieldPrep, scene: Scene, boxes: np.ndarray) -> tuple[np.
     return a, meets
 
 
-@pytest.mark.parametrize("name", list(SCENES))
-def test_box_bounds_and_classify_hold_every_sample(renderer, name):
+def box_case(name: str, tag: bytes, count: int):
+    """Scene `name` of SCENES, its threshold, field and bins of 16 cells a side, a generator
+    seeded by `tag` and the name, and `count` random boxes (random_boxes) from it."""
     scene = SCENES[name]()
-    T = scene.field.threshold
     prep = P.prepare_field(scene)
     assert not prep.empty
-    lat = P.make_lattice(prep.box_hi, 16, 1)
-    bins = P.build_bins(prep, lat)
-    rng = np.random.default_rng(zlib.crc32(name.encode()))
-    boxes = random_boxes(rng, prep, bins, BOXES)
+    bins = P.build_bins(prep, P.make_lattice(prep.box_hi, 16, 1))
+    rng = np.random.default_rng(zlib.crc32(tag + name.encode()))
+    return scene, scene.field.threshold, prep, bins, rng, random_boxes(rng, prep, bins, count)
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_box_bounds_and_classify_hold_every_sample(renderer, name):
+    scene, T, prep, bins, rng, boxes = box_case(name, b"", BOXES)
     bounds, cls = run_bounds(renderer, scene, prep, bins, boxes)
     pts = box_samples(rng, prep, boxes)
     n = pts.shape[0]
@@ -335,12 +340,7 @@ def test_block_bounds_hold_every_sample_of_each_cell(renderer, name):
     """im_block_cell_bounds (the no-miss test's one pass for the 8 cells of a 2x2x2 block)
     holds D over each of its cells, as im_box_bounds does over a box (same samples, same
     slack), and is as tight: within that slack of im_box_bounds of the cell's box."""
-    scene = SCENES[name]()
-    T = scene.field.threshold
-    prep = P.prepare_field(scene)
-    bins = P.build_bins(prep, P.make_lattice(prep.box_hi, 16, 1))
-    rng = np.random.default_rng(zlib.crc32(b"block" + name.encode()))
-    boxes = random_boxes(rng, prep, bins, BOXES // 4)
+    scene, T, prep, bins, rng, boxes = box_case(name, b"block", BOXES // 4)
     # blocks of two cells a side at the random boxes' corners, inside the same bins
     cell = (np.min(boxes[:, 1] - boxes[:, 0], axis=1) / 2).astype(np.float32)
     blo = np.zeros((boxes.shape[0], 4), np.float32)
@@ -503,14 +503,7 @@ def test_axis_curvature_bounds_hold_every_second_difference(renderer, name):
     differences of dense float64 samples of F along axis lines through random points of each
     box (each one is F_aa somewhere in its two spacings) lie in [lo, hi], within F's float64
     rounding over the spacing squared. The no-miss mode's second-order tests rest on it."""
-    from dataclasses import replace
-
-    scene = SCENES[name]()
-    T = scene.field.threshold
-    prep = P.prepare_field(scene)
-    bins = P.build_bins(prep, P.make_lattice(prep.box_hi, 16, 1))
-    rng = np.random.default_rng(zlib.crc32(b"curv" + name.encode()))
-    boxes = random_boxes(rng, prep, bins, BOXES // 3)
+    scene, T, prep, bins, rng, boxes = box_case(name, b"curv", BOXES // 3)
     spec = replace(KernelSpec.for_scene(scene), no_miss=True)
     kern = bounds_kernel(renderer, spec, CURV_SRC, "t_curv")
     n = boxes.shape[0]
@@ -564,8 +557,6 @@ def test_no_miss_cleared_cells_keep_their_sign(renderer, name):
     corners' margin against the trilinear interpolation error of the block's curvature bound).
     Dense float64 samples of the cells next to the surface (those sharing a corner with an
     alive cell, where the second-order test does the clearing) never leave that side."""
-    from isomarch.server.render.spec import BRICK, MASK_WORDS, mask_stride
-
     base = SCENES[name]()
     T = base.field.threshold
     scene = base.model_copy(update={"render": base.render.model_copy(update={
