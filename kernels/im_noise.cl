@@ -1,9 +1,13 @@
 /* Ken Perlin's improved noise (2002) and its fBm (FIELD.md section 3), with analytic gradients.
  *
  * The permutation is the one of Perlin's reference implementation, indexed modulo 256 (the
- * reference's doubled 512-entry table gives the same values). Lattice coordinates reach the
- * kernel already reduced modulo 256 in float64 on the host (noise_off), so a scene far from the
- * origin keeps full float32 precision in the noise: perlin has period 256 in each axis.
+ * reference's doubled 512-entry table gives the same values). The lattice coordinates of the
+ * local frame's origin reach the kernel from the host's float64 (noise_off) split into their
+ * integer cell, modulo 256 (perlin's period), and their fraction in [0, 1), so the coordinate
+ * the kernel rounds is fraction + f l^o p, a few times the local frame's extent in cells:
+ * adding p to the whole coordinate (up to 256 + that) rounded to float32's ulp at 256..512,
+ * 3e-5 of a cell, 8x the rounding of f l^o p itself, which made the noise the largest float32
+ * error of F and flipped grazing rays. A scene far from the origin keeps full precision too.
  */
 
 __constant uchar im_perm[256] = {
@@ -57,12 +61,12 @@ inline void im_hashes(int X, int Y, int Z, int h[8])
     h[6] = IM_P(AB + 1); h[7] = IM_P(BB + 1);
 }
 
-/* perlin(c) for lattice coordinates c with 0 <= c < ~512. */
-inline float im_perlin(float3 c)
+/* perlin(base + t) for integer lattice coordinates base and any t (perlin has period 256). */
+inline float im_perlin_at(float3 t, int3 base)
 {
-    float3 fl = floor(c);
-    float3 x = c - fl;
-    int3 L = convert_int3(fl) & 255;
+    float3 fl = floor(t);
+    float3 x = t - fl;
+    int3 L = (convert_int3(fl) + base) & 255;
     int h[8];
     im_hashes(L.x, L.y, L.z, h);
     float n[8];
@@ -76,12 +80,12 @@ inline float im_perlin(float3 c)
     return mix(mix(x00, x10, v), mix(x01, x11, v), w);
 }
 
-/* perlin(c) and its gradient with respect to c. */
-inline float im_perlin_grad(float3 c, float3 *grad)
+/* perlin(base + t) and its gradient with respect to t. */
+inline float im_perlin_grad_at(float3 t, int3 base, float3 *grad)
 {
-    float3 fl = floor(c);
-    float3 x = c - fl;
-    int3 L = convert_int3(fl) & 255;
+    float3 fl = floor(t);
+    float3 x = t - fl;
+    int3 L = (convert_int3(fl) + base) & 255;
     int h[8];
     im_hashes(L.x, L.y, L.z, h);
     float3 fw = (float3)(im_fade(x.x), im_fade(x.y), im_fade(x.z));
@@ -105,13 +109,21 @@ inline float im_perlin_grad(float3 c, float3 *grad)
     return val;
 }
 
-/* fbm(p) = sum_o g^o perlin(f l^o p + offset), p in the local frame (see noise_off). */
+inline float im_perlin(float3 c) { return im_perlin_at(c, (int3)(0)); }
+inline float im_perlin_grad(float3 c, float3 *grad)
+{
+    return im_perlin_grad_at(c, (int3)(0), grad);
+}
+
+/* fbm(p) = sum_o g^o perlin(f l^o p + offset), p in the local frame: per octave, noise_off
+ * holds (fraction of the origin's lattice coordinates, f l^o) and (their cell mod 256, 0). */
 inline float im_fbm(const im_field_t *fld, float3 p)
 {
     float sum = 0.0f, amp = 1.0f;
     for (int o = 0; o < fld->noise_octaves; ++o) {
-        float4 off = fld->noise_off[o];
-        sum += amp * im_perlin(off.xyz + off.w * p);
+        float4 off = fld->noise_off[2 * o];
+        int3 cell = convert_int3(fld->noise_off[2 * o + 1].xyz);
+        sum += amp * im_perlin_at(off.xyz + off.w * p, cell);
         amp *= fld->noise_gain;
     }
     return sum;
@@ -122,9 +134,10 @@ inline float im_fbm_grad(const im_field_t *fld, float3 p, float3 *grad)
     float sum = 0.0f, amp = 1.0f;
     float3 g = (float3)(0.0f);
     for (int o = 0; o < fld->noise_octaves; ++o) {
-        float4 off = fld->noise_off[o];
+        float4 off = fld->noise_off[2 * o];
+        int3 cell = convert_int3(fld->noise_off[2 * o + 1].xyz);
         float3 go;
-        sum += amp * im_perlin_grad(off.xyz + off.w * p, &go);
+        sum += amp * im_perlin_grad_at(off.xyz + off.w * p, cell, &go);
         g += (amp * off.w) * go;
         amp *= fld->noise_gain;
     }

@@ -33,7 +33,8 @@ typedef struct {
     float threshold;                  /* T */
     float sharpness;                  /* Blinn's b */
 #if IM_NOISE
-    __global const float4 *noise_off; /* per octave: (f l^o origin + offset) mod 256, scale in w */
+    __global const float4 *noise_off; /* per octave o, at 2o: fraction of f l^o origin + offset,
+                                         scale f l^o in w; at 2o + 1: its cell mod 256 */
     float noise_amp;                  /* a */
     float noise_gain;                 /* g */
     int noise_octaves;                /* O */

@@ -155,12 +155,17 @@ def field_args(
     if spec.noise:
         nz = scene.field.noise
         assert nz is not None
-        offs = np.zeros((nz.octaves, 4), dtype=np.float32)
+        offs = np.zeros((2 * nz.octaves, 4), dtype=np.float32)
         for o in range(nz.octaves):
             scale = nz.frequency * nz.lacunarity**o
-            # lattice coordinates of the local origin, reduced by perlin's period in float64
-            offs[o, :3] = np.mod(scale * prep.origin + np.asarray(nz.offset), 256.0)
-            offs[o, 3] = scale
+            # lattice coordinates of the local origin in float64, as their fraction (the
+            # kernel adds f l^o p to it: a small number, rounded finely) and their cell
+            # reduced by perlin's period (im_noise.cl)
+            c = scale * prep.origin + np.asarray(nz.offset, dtype=np.float64)
+            cell = np.floor(c)
+            offs[2 * o, :3] = c - cell
+            offs[2 * o, 3] = scale
+            offs[2 * o + 1, :3] = np.mod(cell, 256.0)
         # the reference's slope bound of the noise factor along an axis (PERLIN_SLOPE_BOUND
         # per octave); along a direction d it is that times |d|_1. Its second derivative along
         # d is at most curv * (PERLIN_CURV_AA + PERLIN_CURV_AB (|d|_1^2 - 1)).

@@ -29,6 +29,15 @@ __kernel void t_field(IM_FIELD_ARGS, __global const float4 *pts, const int n,
     plain[k] = im_field(&fld, pts[k].xyz);
 }
 #if IM_NOISE
+__kernel void t_fbm(IM_FIELD_ARGS, __global const float4 *pts, const int n,
+                    __global float2 *out)
+{
+    int k = get_global_id(0);
+    if (k >= n) return;
+    IM_FIELD_FILL(fld);
+    float3 g;
+    out[k] = (float2)(im_fbm(&fld, pts[k].xyz), im_fbm_grad(&fld, pts[k].xyz, &g));
+}
 __kernel void t_perlin(__global const float4 *pts, const int n, __global float4 *out)
 {
     int k = get_global_id(0);
@@ -147,6 +156,35 @@ def test_perlin_matches_reference(renderer):
     np.testing.assert_allclose(out[:, 3], val, atol=2e-5)
     np.testing.assert_allclose(out[:, :3], grad, atol=2e-4)
     np.testing.assert_allclose(npnoise.perlin(exact), val, atol=1e-12)
+
+
+def test_noise_rounds_only_the_local_coordinate(renderer):
+    """The kernel's fBm agrees with float64 at its float32 local points to the rounding of
+    f l^o p (plus the fraction of the origin's lattice coordinates, below 1), not of the whole
+    lattice coordinate: with an offset that puts the top octave's coordinates past 256, adding
+    f l^o p to the coordinate reduced mod 256 rounded to 3e-5 of a cell there, and fbm's
+    largest error over these points was 4.2e-5 (measured); split into cell and fraction it is
+    1.7e-6."""
+    scene = scene_doc("soft", True)
+    doc = scene.model_dump(mode="json")
+    doc["field"]["noise"].update(frequency=4.0, octaves=3, offset=[250.3, 201.7, 233.2])
+    scene = Scene.model_validate(doc)
+    spec = KernelSpec.for_scene(scene)
+    prep = P.prepare_field(scene)
+    lat = P.make_lattice(prep.box_hi, 32, BRICK)
+    fargs = field_args(renderer.dev, scene, spec, prep, P.build_bins(prep, lat))
+    rng = np.random.default_rng(11)
+    n = 20_000
+    pts = np.zeros((n, 4), np.float32)
+    pts[:, :3] = rng.uniform(0, 1, (n, 3)) * prep.box_hi
+    out = np.empty((n, 2), np.float32)
+    ob = renderer.dev.out(out.nbytes)
+    build(renderer, spec).t_fbm(renderer.queue, (n,), None, *fargs, renderer.dev.buf(pts),
+                                np.int32(n), ob)
+    cl.enqueue_copy(renderer.queue, out, ob)
+    ref = npnoise.fbm(pts[:, :3].astype(np.float64) + prep.origin, scene.field.noise)
+    assert np.abs(out[:, 0] - ref).max() < 5e-6
+    np.testing.assert_allclose(out[:, 1], out[:, 0], rtol=0, atol=1e-6)
 
 
 def test_noise_far_from_origin_keeps_precision(renderer):
