@@ -56,7 +56,8 @@ paths:
               schema:
                 type: string
             X-Isomarch-Method:
-              description: '''grid'', ''march'' or ''segment'''
+              description: '''grid'', ''march'' or ''segment'': the method that ran (render.method ''auto''
+                resolved; X-Isomarch-Stats'' method_reason says why)'
               schema:
                 type: string
             X-Isomarch-Prep-Seconds:
@@ -2749,7 +2750,15 @@ components:
         method:
           type: string
           title: Method
-          description: '''grid'', ''march'' or ''segment'''
+          description: '''grid'', ''march'' or ''segment'': the method the render would run (render.method
+            ''auto'' resolved)'
+        method_reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Method Reason
+          description: 'render.method ''auto'': what it chose and why (the cost model''s prediction);
+            null for a method set in the scene'
         width:
           type: integer
           title: Width
@@ -2819,10 +2828,16 @@ components:
       properties:
         method:
           default: grid
+          description: 'grid: the 2005 note''s grid (prepared corners, DDA, the interpolant''s first root
+            refined on F); march: plain ray marching at fixed steps (the baseline; misses what falls between
+            steps); segment: segment tracing, Lipschitz-safe steps on F; auto: the grid or segment tracing,
+            whichever a cost model predicts faster for the scene (never march), stated with its reason
+            in the frame''s stats (method_reason)'
           enum:
           - grid
           - march
           - segment
+          - auto
           title: Method
           type: string
         grid:

@@ -293,7 +293,7 @@ def render(
     width: Annotated[int | None, typer.Option(help="camera.width, in pixels")] = None,
     height: Annotated[int | None, typer.Option(help="camera.height, in pixels")] = None,
     method: Annotated[
-        str | None, typer.Option(help="render.method: grid, march or segment")
+        str | None, typer.Option(help="render.method: grid, march, segment or auto")
     ] = None,
     channels: Annotated[
         list[str] | None,

@@ -53,7 +53,7 @@ def render_command(
             "number; a per-vertex list in the document for the same attribute is an error",
         ),
     ] = None,
-    method: Annotated[str | None, typer.Option(help="grid, march or segment")] = None,
+    method: Annotated[str | None, typer.Option(help="grid, march, segment or auto")] = None,
     resolution: Annotated[
         int | None,
         typer.Option(help="grid cells along the longest axis (default: from the image footprint)"),
@@ -144,10 +144,12 @@ def render_command(
     typer.echo(
         f"scene     {st.get('vertices', 0)} vertices, {scene.field.falloff.value}, "
         f"noise {'on' if scene.field.noise else 'off'}, {cam.width}x{cam.height}, "
-        f"method {scene.render.method}"
+        f"method {st['method']}"
     )
+    if "method_reason" in st:
+        typer.echo(f"auto      {st['method_reason']}")
     typer.echo(f"kernel    {st['kernel_spec']}")
-    if scene.render.method == "grid" and "grid_shape" in st:
+    if st["method"] == "grid" and "grid_shape" in st:
         frac = st["corners_evaluated"] / max(st["corners_dense"], 1)
         why = st.get("resolution_from", "set")
         if why == "footprint":

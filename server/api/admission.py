@@ -115,7 +115,7 @@ def check_cost_limits(scene: Scene, est: Estimate, svc: Service) -> None:
     """The grid-cell limit (max_grid_cells), from the estimate's dense grid."""
     cells = est.cells_dense
     limit = svc.settings.max_grid_cells
-    if scene.render.method == "grid" and cells > limit:
+    if est.method == "grid" and cells > limit:
         shape = "x".join(str(c) for c in est.grid_shape)
         raise limit_error(
             "render.grid.resolution",

@@ -490,7 +490,8 @@ def _check_file_frame(checked: CheckedFrame, svc: Service) -> None:
             setting="max_vertices",
         )
     scene = checked.scene
-    if scene.render.method == "grid":
+    # 'auto' may pick the grid: its cells are bounded before the file's points are read
+    if scene.render.method in ("grid", "auto"):
         res = scene.render.grid.resolution_bound
         cells = file_grid_cells_bound(res)
         if cells > s.max_grid_cells:

@@ -152,7 +152,10 @@ RENDER_RESPONSES: dict[int | str, dict[str, Any]] = {
                 "time spent writing the file (EXR or PNG)", "number"
             ),
             "X-Isomarch-Device": header_doc("the OpenCL device that rendered the frame"),
-            "X-Isomarch-Method": header_doc("'grid', 'march' or 'segment'"),
+            "X-Isomarch-Method": header_doc(
+                "'grid', 'march' or 'segment': the method that ran (render.method 'auto' "
+                "resolved; X-Isomarch-Stats' method_reason says why)"
+            ),
             "X-Isomarch-Prep-Seconds": header_doc("host and device preparation time", "number"),
             "X-Isomarch-Render-Seconds": header_doc("time in the render kernels", "number"),
             "X-Isomarch-Total-Seconds": header_doc("the renderer's whole time", "number"),
@@ -431,10 +434,11 @@ async def _unless_disconnected(request: Request, work: Awaitable[T]) -> T:
 )
 async def check_render(request: Request, svc: ServiceDep) -> RenderCheck:
     scene, est = await admit(request, svc)
-    grid = scene.render.method == "grid"
+    grid = est.method == "grid"
     return RenderCheck(
         ok=True,
-        method=scene.render.method,
+        method=est.method,
+        method_reason=est.method_reason,
         width=scene.camera.width,
         height=scene.camera.height,
         pixels=scene.camera.width * scene.camera.height,

@@ -172,7 +172,15 @@ class RenderCheck(_Body):
     ok: Literal[True] = Field(
         description="always true: a scene that a render would refuse gets that render's error"
     )
-    method: str = Field(description="'grid', 'march' or 'segment'")
+    method: str = Field(
+        description="'grid', 'march' or 'segment': the method the render would run "
+        "(render.method 'auto' resolved)"
+    )
+    method_reason: str | None = Field(
+        default=None,
+        description="render.method 'auto': what it chose and why (the cost model's "
+        "prediction); null for a method set in the scene",
+    )
     width: int
     height: int
     pixels: int

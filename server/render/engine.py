@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 import pyopencl as cl
 
+from . import auto
 from . import prep as P
 from .device import Device, RenderCancelled, list_devices
 from .estimate import FrameStats
@@ -170,7 +171,17 @@ class Renderer:
     ) -> Frame:
         t_start = time.perf_counter()
         self.dev.forget_events()  # those of a cancelled frame, or of prepare_grid
+        auto_s = 0.0
+        reason = None
+        if scene.render.method == "auto":
+            # the host bound auto's model reads is stage 1's first half: it goes on there
+            field = P.prepare_field(scene) if field is None else field
+            scene, choice = auto.resolve(scene, field)
+            reason = choice.reason
+            auto_s = time.perf_counter() - t_start
         stats: FrameStats = {"device": self.dev.name, "method": scene.render.method}
+        if reason is not None:
+            stats["method_reason"] = reason
         spec = KernelSpec.for_scene(scene)
         if spec.method == "grid":
             stats["no_miss"] = spec.no_miss
@@ -178,9 +189,10 @@ class Renderer:
         built = self.dev.programs.get(spec)
         stats["program_cached"] = len(self.dev.programs) == n_before
         stats["kernel_spec"] = ",".join(spec.defines())
-        stats["build_s"] = time.perf_counter() - t_start
+        stats["build_s"] = time.perf_counter() - t_start - auto_s
         cam = scene.camera
         bound, res, bkey = self._bound(scene, spec, built, cancel, field, stats)
+        stats["field_s"] += auto_s
         key = prepared_key(scene, res, bkey)
         ready = self._prepared.get(key)
         stats["grid_cached"] = ready is not None

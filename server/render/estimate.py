@@ -15,6 +15,7 @@ from typing import Any, TypedDict
 
 import numpy as np
 
+from . import auto
 from . import prep as P
 from .lattice import LADDER_STEPS, world_lattice
 from .scene import Scene
@@ -42,6 +43,13 @@ class Estimate:
     memory_bytes: int
     #: the host part of stage 1, for the render to reuse
     field: P.FieldPrep = field(repr=False, compare=False)
+    #: method 'auto': what it resolves to and why (auto.choose); None for a method set
+    method_reason: str | None = None
+
+    @property
+    def method(self) -> str:
+        """The method the frame runs (kernel_spec's: 'auto' resolved)."""
+        return self.kernel_spec.method
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able, by the names of POST /v1/render/check (no prepared field)."""
@@ -52,12 +60,15 @@ class Estimate:
 
 
 def estimate(scene: Scene) -> Estimate:
-    """The cost of ``scene``: kernel spec, grid shape, dense cell count and a memory bound."""
-    spec = KernelSpec.for_scene(scene)
+    """The cost of ``scene``: kernel spec, grid shape, dense cell count and a memory bound,
+    for the method it would run (``method: "auto"`` resolved as the renderer resolves it)."""
     prep = P.prepare_field(scene)
+    scene, choice = auto.resolve(scene, prep)
+    reason = None if choice.reason == "set" else choice.reason
+    spec = KernelSpec.for_scene(scene)
     n = int(prep.pos.shape[0])
     if prep.empty:
-        return Estimate(spec, True, n, (0, 0, 0), 0, 0, 0, None, 0, prep)
+        return Estimate(spec, True, n, (0, 0, 0), 0, 0, 0, None, 0, prep, reason)
     _, lat = world_lattice(prep, scene.render.grid.resolution_bound, BRICK)
     cells = tuple(int(c) for c in lat.cells)
     return Estimate(
@@ -71,6 +82,7 @@ def estimate(scene: Scene) -> Estimate:
         cell_size=lat.cell,
         memory_bytes=memory_bound(scene, spec, n),
         field=prep,
+        method_reason=reason,
     )
 
 
@@ -113,7 +125,8 @@ class FrameStats(TypedDict, total=False):
     ``render_s`` and ``total_s`` are this ``total_s`` and the worker's ``wall_s``."""
 
     device: str  #: 'platform: device'
-    method: str  #: grid, march or segment
+    method: str  #: grid, march or segment (what ran: 'auto' resolved)
+    method_reason: str  #: method 'auto': what it chose and why (auto.choose)
     no_miss: bool  #: grid: the no-miss mode ran (grid.no_miss, 'auto' resolved: Scene.no_miss)
     kernel_spec: str  #: the -D defines of the program, comma-separated
     program_cached: bool  #: the program was built by an earlier frame

@@ -305,7 +305,15 @@ class SegmentSettings(_Model):
 class RenderSettings(_Model):
     """How to render: method, quality and output channels."""
 
-    method: Literal["grid", "march", "segment"] = "grid"
+    method: Literal["grid", "march", "segment", "auto"] = Field(
+        default="grid",
+        description="grid: the 2005 note's grid (prepared corners, DDA, the interpolant's "
+        "first root refined on F); march: plain ray marching at fixed steps (the baseline; "
+        "misses what falls between steps); segment: segment tracing, Lipschitz-safe steps on "
+        "F; auto: the grid or segment tracing, whichever a cost model predicts faster for "
+        "the scene (never march), stated with its reason in the frame's stats "
+        "(method_reason)",
+    )
     grid: GridSettings = GridSettings()
     march: MarchSettings = MarchSettings()
     segment: SegmentSettings = SegmentSettings()

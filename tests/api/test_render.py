@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 from isomarch.server.render.exr import decode_exr
 
-from .helpers import SCENE, obj_bytes, ply_bytes, scene
+from .helpers import DELETE, SCENE, obj_bytes, ply_bytes, scene
 
 
 def _multipart(doc: dict, mesh: bytes, filename: str = "blob.obj") -> dict:
@@ -74,6 +74,37 @@ def test_march_method_renders(client: TestClient) -> None:
                                                 "render.march.steps": 128}))
     assert r.status_code == 200, r.text
     assert r.headers["x-isomarch-method"] == "march"
+
+
+def _auto_docs() -> dict[str, dict]:
+    """A scene auto sends to segment tracing (a cheap field, few rays) and one it sends to the
+    grid (inverse_square: every vertex in every evaluation), within TEST_LIMITS."""
+    return {
+        "segment": scene(**{"render.method": "auto", "field.noise": DELETE}),
+        "grid": scene(**{"render.method": "auto", "camera.width": 64, "camera.height": 48,
+                         "mesh.vertices": [[x * 0.1, 0.0, 0.0] for x in range(-8, 9)],
+                         "field.falloff": "inverse_square", "mesh.radius": 0.1}),
+    }
+
+
+def test_auto_says_what_it_ran_and_why(client: TestClient) -> None:
+    for method, doc in _auto_docs().items():
+        check = client.post("/v1/render/check", json=doc)
+        assert check.status_code == 200, check.text
+        assert check.json()["method"] == method
+        r = client.post("/v1/render", json=doc)
+        assert r.status_code == 200, r.text
+        stats = json.loads(r.headers["x-isomarch-stats"])
+        assert r.headers["x-isomarch-method"] == stats["method"] == method
+        assert stats["method_reason"] == check.json()["method_reason"]
+        assert stats["method_reason"].startswith(method + ": ")
+
+
+def test_a_method_set_has_no_reason(client: TestClient) -> None:
+    r = client.post("/v1/render/check", json=SCENE)
+    assert r.json()["method"] == "grid" and r.json()["method_reason"] is None
+    r = client.post("/v1/render", json=SCENE)
+    assert "method_reason" not in json.loads(r.headers["x-isomarch-stats"])
 
 
 MESH = np.array([[-0.4, 0.0, 0.0], [0.4, 0.0, 0.0], [0.0, 0.3, 0.1]])

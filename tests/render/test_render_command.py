@@ -48,6 +48,15 @@ def test_renders_the_minimal_document(tmp_path):
     assert 0.05 < ch["A"].astype(float).mean() < 0.2
 
 
+def test_auto_prints_its_choice(tmp_path):
+    out = tmp_path / "out.exr"
+    args = ["render", str(write(tmp_path, DOC)), "-o", str(out), "--method", "auto"]
+    res = CliRunner().invoke(app, [*args, "--width", "320", "--height", "180"])
+    assert res.exit_code == 0, res.output
+    assert "method grid" in res.output
+    assert "auto      grid: segment tracing predicted at" in res.output
+
+
 def test_mesh_file_replaces_vertices(tmp_path):
     obj = tmp_path / "two.obj"
     obj.write_text("v -0.4 0 0\nv 0.4 0 0\nv 0 0.3 0\nf 1 2 3\n")
