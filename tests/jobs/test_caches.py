@@ -41,7 +41,7 @@ from isomarch.server.render.mesh import load_points
 from isomarch.server.render.scene import Scene
 from pydantic import ValidationError
 
-from .conftest import ManualBackend, run_to_end, scene
+from .conftest import ManualBackend, run_to_end, scene, until
 
 N_POINTS = 2000
 
@@ -274,8 +274,11 @@ def test_a_stored_file_cannot_be_deleted_while_an_unfinished_job_names_it(manage
     with pytest.raises(MeshMissing):
         m.delete_mesh(other)
     # the frame fails for good (max_failures 1 would do it at once; here: 3 tries)
+    frame = view.frames[0].frame
     for attempt in range(1, 4):
-        until_task = backend.task(view.frames[0].frame, attempt)
+        # the manager's dispatch thread submits the task: wait for it, as test_manager does
+        until(lambda a=attempt: any(t.frame == frame and t.attempt == a for t in backend.tasks))
+        until_task = backend.task(frame, attempt)
         backend.send(until_task, "started")
         backend.send(until_task, "failed", error="RuntimeError: boom")
         m._fill()
