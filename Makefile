@@ -6,8 +6,8 @@ STAMP  := $(VENV)/.installed
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: profile openapi run test test-slow test-all test-browser bench bench-jobs bench-cache \
-        bench-interactive report report-smoke mutants lint lock clean venv
+.PHONY: opencl profile openapi run test test-slow test-all test-browser bench bench-jobs bench-cache \
+        bench-interactive bench-auto report report-smoke mutants lint lock clean venv
 
 venv: $(STAMP)
 
@@ -15,7 +15,20 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[server,client,dev]'
+	$(MAKE) --no-print-directory opencl
 	touch $(STAMP)
+
+# An OpenCL device that compiles a kernel. The wheel's PoCL (3.0, on LLVM 14) does not know
+# CPUs newer than its LLVM (an AMD EPYC of family 26, Zen 5: "unknown target CPU 'generic'");
+# there Debian's PoCL is installed beside it (as root, or with password-less sudo), and the
+# renderer takes the first PoCL that compiles (isomarch-server devices lists them).
+SUDO := $(shell [ "$$(id -u)" = 0 ] || ! command -v sudo >/dev/null || echo "sudo -n")
+opencl:
+	@$(VENV)/bin/isomarch-server devices || { \
+	    echo "installing Debian's pocl-opencl-icd, a PoCL that compiles for this CPU"; \
+	    $(SUDO) apt-get update -qq && \
+	    $(SUDO) apt-get install -y -qq --no-install-recommends pocl-opencl-icd && \
+	    $(VENV)/bin/isomarch-server devices; }
 
 run: $(STAMP)
 	$(VENV)/bin/isomarch-server serve --host $(HOST) --port $(PORT)
@@ -53,6 +66,10 @@ profile: $(STAMP)
 # a camera-only job with the prepared-field cache against re-preparing every frame (issue 11)
 bench-cache: $(STAMP)
 	$(PY) bench/bench_cache.py
+
+# method 'auto' against the grid and segment tracing per case and image size, and its refit (issue 11)
+bench-auto: $(STAMP)
+	$(PY) bench/bench_auto.py --fit
 
 # the work-precision report of every scene in bench/scenes/ (issue 3): plots, table, JSON
 report: $(STAMP)

@@ -143,6 +143,38 @@ def openapi_command(
         output.write_text(text)
 
 
+@app.command("devices")
+def devices_command(
+    device: Annotated[
+        str | None,
+        typer.Option(help="the selector to try, as serve's devices setting takes it (e.g. gpu)"),
+    ] = None,
+) -> None:
+    """List the OpenCL devices, whether each compiles a kernel, and the one the renderer takes;
+    exit 1, saying why and what to install, when none does (make venv runs this)."""
+    import pyopencl as cl
+
+    from .render.device import NoUsableDevice, choose_device, describe, probe
+
+    try:
+        plats = cl.get_platforms()
+    except cl.Error as exc:
+        raise fail(f"no OpenCL platform: {exc}", 1, "devices") from None
+    try:
+        chosen: cl.Device | None = choose_device(device)
+        problem = ""
+    except (NoUsableDevice, ValueError) as exc:
+        chosen, problem = None, str(exc)
+    for plat in plats:
+        for dev in plat.get_devices():
+            why = probe(dev)
+            mark = "*" if chosen is not None and dev.int_ptr == chosen.int_ptr else " "
+            state = "compiles" if why is None else f"does not compile: {why}"
+            typer.echo(f"{mark} {describe(dev)}: {state}")
+    if chosen is None:
+        raise fail(problem, 1, "devices")
+
+
 # `isomarch-server render SCENE.json -o OUT.exr`: one frame locally, no server
 from .render_command import render_command  # noqa: E402
 

@@ -13,7 +13,17 @@ import pyopencl.cltypes as clt
 from .program import BuiltProgram, ProgramCache
 from .scheduler import RenderCancelled
 
-__all__ = ["Device", "RenderCancelled", "choose_device", "f4", "i4", "list_devices"]
+__all__ = [
+    "Device",
+    "NoUsableDevice",
+    "RenderCancelled",
+    "choose_device",
+    "describe",
+    "f4",
+    "i4",
+    "list_devices",
+    "probe",
+]
 
 
 def list_devices() -> list[dict[str, str | bool]]:
@@ -36,21 +46,83 @@ def list_devices() -> list[dict[str, str | bool]]:
     return out
 
 
+class NoUsableDevice(RuntimeError):
+    """No OpenCL device that the selection names can compile a kernel."""
+
+
+#: a kernel every OpenCL C compiler builds: what "usable" means for a device
+_PROBE_SOURCE = "__kernel void im_probe(__global float *a) { a[get_global_id(0)] = sqrt(a[0]); }"
+#: per device (int_ptr), None where the probe built, else the compiler's complaint
+_PROBED: dict[int, str | None] = {}
+
+#: what to do where PoCL's compiler does not know the CPU (seen: pocl-binary-distribution 3.0,
+#: PoCL 3.0 on LLVM 14, on an AMD EPYC of family 26, Zen 5: "unknown target CPU 'generic'")
+FIX_HINT = (
+    "the OpenCL compiler cannot build for this machine; where PoCL's LLVM is older than the "
+    "CPU, install a newer PoCL beside the wheel's, e.g. Debian's: apt-get install "
+    "pocl-opencl-icd (make venv and .ci/run do this when they can)"
+)
+
+
+def describe(dev: cl.Device) -> str:
+    """A device as its messages name it: platform (its version): device."""
+    plat = dev.platform
+    return f"{plat.name} ({plat.version.strip()}): {dev.name.strip()}"
+
+
+def probe(dev: cl.Device) -> str | None:
+    """None if ``dev`` compiles a trivial kernel, else the first line of the compiler's error
+    (checked once per device and process)."""
+    key = int(dev.int_ptr)
+    if key not in _PROBED:
+        try:
+            cl.Program(cl.Context([dev]), _PROBE_SOURCE).build()
+            _PROBED[key] = None
+        except cl.Error as exc:
+            lines = [ln.strip() for ln in str(exc).splitlines()]
+            why = [ln for ln in lines if ln.startswith("error:")] or [ln for ln in lines if ln]
+            _PROBED[key] = why[0] if why else type(exc).__name__
+    return _PROBED[key]
+
+
 def choose_device(device: str | None) -> cl.Device:
-    """PoCL's CPU device by default; else the first device whose platform or name contains
-    ``device`` (case-insensitive), e.g. "nvidia", "pocl", "cuda", "gpu"."""
+    """The first device whose platform, name or type contains ``device`` (case-insensitive,
+    e.g. "nvidia", "pocl", "cuda", "gpu") and that compiles a kernel (:func:`probe`); by
+    default PoCL's CPU device, else any device that compiles. A machine may hold two PoCLs
+    (the wheel's and a system one, for a CPU the wheel's LLVM does not know): the first that
+    compiles is taken. :class:`NoUsableDevice` names every candidate and its compiler's
+    complaint when none compiles; ValueError when none matches ``device``."""
     plats = cl.get_platforms()
     if not plats:
-        raise RuntimeError("no OpenCL platform found (is pocl-binary-distribution installed?)")
+        raise NoUsableDevice("no OpenCL platform found (is pocl-binary-distribution installed?)")
     want = (device or "pocl").lower()
+    matches: list[cl.Device] = []
+    others: list[cl.Device] = []
     for plat in plats:
         for dev in plat.get_devices():
             names = f"{plat.name} {dev.name} {cl.device_type.to_string(dev.type)}".lower()
             if want in names or (want == "pocl" and "portable computing language" in names):
-                return dev
+                matches.append(dev)
+            else:
+                others.append(dev)
     if device is None:
-        return plats[0].get_devices()[0]
-    raise ValueError(f"no OpenCL device matches {device!r}")
+        matches += others
+    elif not matches:
+        raise ValueError(f"no OpenCL device matches {device!r}")
+    failed = []
+    for dev in matches:
+        why = probe(dev)
+        if why is None:
+            return dev
+        failed.append(f"{describe(dev)}: {why}")
+    raise NoUsableDevice(
+        "no OpenCL device"
+        + ("" if device is None else f" matching {device!r}")
+        + " compiles a kernel ("
+        + "; ".join(failed)
+        + "): "
+        + FIX_HINT
+    )
 
 
 def f4(v: np.ndarray | tuple[float, ...], w: float = 0.0) -> np.ndarray:

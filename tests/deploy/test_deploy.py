@@ -368,8 +368,8 @@ def test_the_lock_pins_every_requirement_of_pyproject_with_hashes() -> None:
 # =============================================================== PoCL under the image's env
 _CL_PROBE = """
 import json, pyopencl as cl
-plat = next(p for p in cl.get_platforms() if "Portable" in p.name)
-dev = plat.get_devices()[0]
+from isomarch.server.render.device import choose_device
+dev = choose_device("pocl")  # the renderer's own choice: the first PoCL that compiles
 ctx = cl.Context([dev])
 prg = cl.Program(ctx, "__kernel void k(__global float *a) { a[get_global_id(0)] = 2.0f; }")
 prg.build().k  # the kernel object: pyopencl makes (and caches) its argument invoker
