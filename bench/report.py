@@ -209,6 +209,8 @@ FAMILIES = [
     # what a document without a render object gets: the resolution from the image footprint,
     # grid.no_miss 'auto'
     Family("default", {"method": "grid"}, requires="GridSettings.cell_pixels"),
+    # the grid or segment tracing by server/render/auto.py's cost model
+    Family("auto", {"method": "auto"}),
 ]
 
 
@@ -361,6 +363,40 @@ def timed(
     return frame, med
 
 
+#: the interleaved timing of the fastest, default and auto settings goes on while its rounds
+#: add up to under this many times --min-time (at most MAX_TIMED_RUNS rounds)
+INTERLEAVED_MIN_TIMES = 5
+
+
+def interleaved(renderer, doc: dict, runs: list[dict], args) -> dict[str, Any] | None:
+    """The fastest setting meeting the bar, the default and auto timed again in rounds, one
+    run of each per round, so that a slow spell of the shared machine (which the sweep's
+    settings, timed one after another, each meet alone) weighs on the three alike: the
+    medians per label. None where there is nothing to compare."""
+    from isomarch.server.render.scene import Scene
+
+    best = _best(runs)
+    rows = {r["label"]: r for r in runs if r.get("time")}
+    labels = list(dict.fromkeys(x for x in (best and best["label"], "default", "auto")
+                                if x in rows))
+    if best is None or len(labels) < 2:
+        return None
+    scenes = {k: Scene.model_validate({**doc, "render": {**rows[k]["render"],
+                                                          "channels": ["N", "T"]}})
+              for k in labels}
+    times: dict[str, list[float]] = {k: [] for k in labels}
+    spent, rounds = 0.0, 0
+    budget = INTERLEAVED_MIN_TIMES * args.min_time
+    while rounds < args.repeat or (spent < budget and rounds < MAX_TIMED_RUNS):
+        for k, scene in scenes.items():
+            t = float(renderer.render(scene).stats["total_s"])
+            times[k].append(t)
+            spent += t
+        rounds += 1
+    return {"rounds": rounds, "best": best["label"],
+            "s": {k: statistics.median(v) for k, v in times.items()}}
+
+
 def film_time(t: dict[str, Any], pixels: int) -> float:
     """The frame's time extrapolated to FILM: the per-frame part plus render_s per pixel."""
     fixed = t["total_s"] - t["render_s"]
@@ -446,6 +482,7 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
             try:
                 frame, tm = timed(renderer, scene, args.repeat, not args.no_warmup, args.min_time)
                 row["time"] = tm
+                row["ran"] = frame.stats["method"]
                 row["error"] = errors(frame.channels, ref, length)
                 row["error"]["off_surface_pixels"] = off_surface(frame.channels, scene, length)
             except Exception as exc:  # a crash is a finding: keep it in the report
@@ -474,6 +511,7 @@ def run_case(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
                                            "why": f"predicted {t * growth:.1f}s > cap {args.cap}s"})
                 break
     summarize(out)
+    out["interleaved"] = interleaved(renderer, doc, out["runs"], args)
     return out
 
 
@@ -726,10 +764,12 @@ def run_film(renderer, case, size: tuple[int, int], args, log) -> dict[str, Any]
             log(f"  {setting.label}: CRASH {row['crash']}")
             continue
         row["time"] = tm
+        row["ran"] = frame.stats["method"]
         row["error"] = errors(frame.channels, ref, length)
         out["runs"].append(row)
         log(f"  {setting.label:28s} {tm['total_s']:7.3f}s  {_err_line(row['error'])}"
             f"{'  *' if row['error']['meets_bar'] else ''}")
+    out["interleaved"] = interleaved(renderer, doc, out["runs"], args)
     return out
 
 
@@ -787,6 +827,38 @@ def plot_case(case: dict[str, Any], path: Path) -> None:
     fig.tight_layout(rect=(0, 0, 1, 0.93))
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def _against_fastest_lines(report: dict[str, Any]) -> list[str]:
+    lines = ["| case | px | fastest meeting the bar | s | default s | x fastest | bar | "
+             "auto ran | auto s | x fastest | bar | rounds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    within = {"default": [0, 0], "auto": [0, 0]}
+    for c in [*report["cases"], *report.get("film", [])]:
+        runs = {r["label"]: r for r in c["runs"]}
+        il = c.get("interleaved")
+        if not il:
+            lines.append(f"| {c['name']} | {c['width']}x{c['height']} | none | - |"
+                         + " - |" * 8)
+            continue
+        t_best = il["s"][il["best"]]
+        cells = [il["best"], _t(t_best)]
+        for label in ("default", "auto"):
+            r, t = runs.get(label), il["s"].get(label)
+            if r is None or t is None:
+                cells += ["-"] * (3 if label == "default" else 4)
+                continue
+            x = t / t_best
+            within[label][0] += x <= 1.25
+            within[label][1] += 1
+            ok = "yes" if r["error"]["meets_bar"] else ""
+            cells += ([_t(t), _x(x), ok] if label == "default"
+                      else [r.get("ran", "-"), _t(t), _x(x), ok])
+        lines.append(f"| {c['name']} | {c['width']}x{c['height']} | " + " | ".join(cells)
+                     + f" | {il['rounds']} |")
+    lines += ["", "Within 1.25x of the fastest meeting the bar: "
+              + "; ".join(f"{k} {v[0]} of {v[1]} cases" for k, v in within.items()) + "."]
+    return lines
 
 
 def _pct(x: float | None) -> str:
@@ -966,6 +1038,16 @@ def write_markdown(report: dict[str, Any], path: Path) -> None:
                          f"reference {c['reference_s']:.2f} s, "
                          f"{100 * c['reference_hit_fraction']:.1f}% of pixels hit.")
         lines += ["", *_film_lines(report)]
+    lines += [
+        "", "## Default and auto against the fastest", "",
+        "Per case, the fastest setting that meets the bar in the sweep (chosen knowing the "
+        "reference), the default and `method: \"auto\"`, timed again in interleaved rounds "
+        "(one run of each per round, the medians; 'rounds' says how many) so that the "
+        "machine's slow spells weigh on the three alike; 'x fastest' is the time over that "
+        "setting's (below 1 where the sweep's order was noise); 'auto ran' is the method auto "
+        "picked. The issue's aim: auto within 1.25x on every case.", "",
+        *_against_fastest_lines(report),
+    ]
     flagged = [c for c in report["cases"] if c["flags"]]
     lines += ["", "## Flags", ""]
     if not flagged:
