@@ -2125,6 +2125,15 @@ components:
           title: First Frame
           description: 'the number of the first frame (the document''s first_frame): the frames are first_frame
             ... first_frame + frame_count - 1'
+        method_reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Method Reason
+          description: 'render.method ''auto'': the method every frame that says ''auto'' runs, chosen
+            once for the whole job on the first such frame (so an animation never switches methods between
+            frames), and why (the cost model''s prediction, as POST /v1/render/check''s method_reason);
+            null when no frame says ''auto'''
         counts:
           $ref: '#/components/schemas/FrameCounts'
         progress:
@@ -2439,6 +2448,15 @@ components:
           title: First Frame
           description: 'the number of the first frame (the document''s first_frame): the frames are first_frame
             ... first_frame + frame_count - 1'
+        method_reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Method Reason
+          description: 'render.method ''auto'': the method every frame that says ''auto'' runs, chosen
+            once for the whole job on the first such frame (so an animation never switches methods between
+            frames), and why (the cost model''s prediction, as POST /v1/render/check''s method_reason);
+            null when no frame says ''auto'''
         counts:
           $ref: '#/components/schemas/FrameCounts'
         progress:

@@ -588,6 +588,8 @@ def _status_text(job: dict[str, Any], all_frames: bool) -> str:
         f"finished  {_when(timings.get('finished_at'))}",
         f"elapsed   {_secs(timings.get('elapsed_s'))}",
     ]
+    if job.get("method_reason"):
+        lines.append(f"method    {job['method_reason']}")
     eta = job.get("eta_s")
     if job.get("state") not in TERMINAL and isinstance(eta, (int, float)):
         lines.append(f"eta       about {eta:.0f} s")

@@ -58,6 +58,7 @@ from ..jobs.model import (
     FrameFileInvalid,
     FrameInvalid,
     JobDocument,
+    MethodPin,
     WorkLimit,
 )
 from ..jobs.states import JOB_TERMINAL, FrameState, JobState
@@ -343,6 +344,7 @@ def _summary_fields(v: JobView, now: float) -> dict[str, Any]:
         progress=v.progress,
         eta_s=v.eta_s,
         first_frame=v.first_frame,
+        method_reason=v.method_reason,
         timings=JobTimings(
             created_at=v.created_at,
             started_at=v.started_at,
@@ -471,11 +473,13 @@ def file_grid_cells_bound(resolution: int) -> int:
     return per_axis**3
 
 
-def _check_file_frame(checked: CheckedFrame, svc: Service) -> None:
+def _check_file_frame(checked: CheckedFrame, svc: Service, pin: MethodPin) -> CheckedFrame:
     """The limits a frame that names a stored file is held to at submission: the file's
     point count (from its record) and, for the grid method, the grid-cell bound that holds for
     any points (:func:`file_grid_cells_bound`). What depends on where the points are (the
-    noise's finest octave across the surface's box) is checked when the frame renders."""
+    noise's finest octave across the surface's box) is checked when the frame renders. The
+    frame with the job's method (``pin``, applied between the two: the first frame of a job's
+    'auto' reads its file's points to choose)."""
     info = checked.file
     assert info is not None
     s = svc.settings
@@ -489,9 +493,9 @@ def _check_file_frame(checked: CheckedFrame, svc: Service) -> None:
             limit=s.max_vertices,
             setting="max_vertices",
         )
+    checked = pin.apply(checked)
     scene = checked.scene
-    # 'auto' may pick the grid: its cells are bounded before the file's points are read
-    if scene.render.method in ("grid", "auto"):
+    if scene.render.method == "grid":
         res = scene.render.grid.resolution_bound
         cells = file_grid_cells_bound(res)
         if cells > s.max_grid_cells:
@@ -507,6 +511,7 @@ def _check_file_frame(checked: CheckedFrame, svc: Service) -> None:
                 limit=s.max_grid_cells,
                 setting="max_grid_cells",
             )
+    return checked
 
 
 #: what the grid-cell estimate is charged per mesh vertex against max_job_expanded_bytes
@@ -528,10 +533,12 @@ def _work_limit(doc: JobDocument, exc: WorkLimit) -> ApiError:
 
 def _check_frames(
     doc: JobDocument, svc: Service
-) -> tuple[list[tuple[str, str]], dict[str, str]]:
+) -> tuple[list[tuple[str, str]], dict[str, str], str | None]:
     """Every frame through the gates of POST /v1/render (runs on a worker thread), one frame
-    at a time; each frame's ``(patch JSON, spec)``, what the job store keeps, and the stored
-    mesh files the frames name (id -> the document path of its first use). The scene is
+    at a time; each frame's ``(patch JSON, spec)``, what the job store keeps, the stored
+    mesh files the frames name (id -> the document path of its first use), and what the
+    job's render.method 'auto' runs and why (model.MethodPin: resolved once, on the first
+    frame that says 'auto', after its cheap limits; None without 'auto'). The scene is
     validated once and each patch against it (model.FrameChecker), so the work and memory of
     a submission grow with its patches, not with frames x scene, and are bounded by
     max_job_expanded_bytes. A frame that names a stored file costs its record, never its
@@ -542,23 +549,26 @@ def _check_frames(
         files=svc.jobs.meshes.info,
         first_frame=doc.first_frame,
     )
+    pin = MethodPin(doc.scene, svc.jobs.meshes.points)
     meshes: dict[str, str] = {}
     # The grid-cell count depends on the mesh, the field and the render settings, never on
-    # the camera: frames that differ only in their camera (most animations) share one estimate.
+    # the camera: frames that differ only in their camera (most animations) share one estimate
+    # (and one method: 'auto' is pinned for the whole job).
     estimates: dict[tuple[str, str, str], Estimate] = {}
     out: list[tuple[str, str]] = []
     try:
         for k, patch in enumerate(doc.iter_patches()):
             checked = checker.check(k, patch)
-            scene = checked.scene
             try:
-                check_cheap_limits(scene, svc)
+                check_cheap_limits(checked.scene, svc)
                 if checked.file is not None:
-                    _check_file_frame(checked, svc)
                     where = f"frames.{k}.mesh.file" if _names_file(patch) else "scene.mesh.file"
                     meshes.setdefault(checked.file.id, where)
-                    out.append((checked.patch, frame_spec(scene)))
+                    checked = _check_file_frame(checked, svc, pin)
+                    out.append((checked.patch, frame_spec(checked.scene)))
                     continue
+                checked = pin.apply(checked)
+                scene = checked.scene
                 est = estimates.get(checked.cost_key)
                 if est is None:
                     checker.charge(ESTIMATE_BYTES_PER_VERTEX * len(scene.mesh.vertices), k)
@@ -570,6 +580,8 @@ def _check_frames(
                 raise _in_frame(k, err, checked.number) from None
             except UnrenderableScene as exc:  # what the render route's handler answers
                 raise _in_frame(k, unrenderable_error(exc), checked.number) from None
+            except MeshMissing as exc:  # MethodPin read the file: deleted since its record
+                raise _mesh_gone(exc, meshes) from None
             out.append((checked.patch, frame_spec(scene)))
     except FrameInvalid as exc:
         raise _frame_invalid(exc) from None
@@ -577,7 +589,19 @@ def _check_frames(
         raise _file_invalid(exc) from None
     except WorkLimit as exc:
         raise _work_limit(doc, exc) from None
-    return out, meshes
+    return out, meshes, pin.reason
+
+
+
+def _mesh_gone(exc: MeshMissing, meshes: dict[str, str]) -> ApiError:
+    """A stored file deleted while the job was checked, at the first path naming it."""
+    return ApiError(
+        422,
+        "validation_error",
+        f"no stored mesh file {exc.mesh_id} (it was deleted while the job was checked): "
+        "upload it again with POST /v1/meshes",
+        field=meshes.get(exc.mesh_id, "mesh.file"),
+    )
 
 
 def _names_file(patch: dict[str, Any]) -> bool:
@@ -633,19 +657,19 @@ async def submit_job(
     except ValidationError as exc:
         raise validation_api_error(exc) from None
     _frame_limit(doc, svc)
-    frames, meshes = await anyio.to_thread.run_sync(_check_frames, doc, svc)
+    frames, meshes, method_reason = await anyio.to_thread.run_sync(_check_frames, doc, svc)
     try:
         view, created = await anyio.to_thread.run_sync(
-            lambda: svc.jobs.submit(doc, idempotency_key, frames=frames, meshes=list(meshes))
+            lambda: svc.jobs.submit(
+                doc,
+                idempotency_key,
+                frames=frames,
+                meshes=list(meshes),
+                method_reason=method_reason,
+            )
         )
     except MeshMissing as exc:  # deleted between the check and the submission
-        raise ApiError(
-            422,
-            "validation_error",
-            f"no stored mesh file {exc.mesh_id} (it was deleted while the job was checked): "
-            "upload it again with POST /v1/meshes",
-            field=meshes.get(exc.mesh_id, "mesh.file"),
-        ) from None
+        raise _mesh_gone(exc, meshes) from None
     except JobConflict as exc:
         raise ApiError(
             409,

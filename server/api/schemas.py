@@ -265,6 +265,13 @@ class JobSummary(_Body):
         description="the number of the first frame (the document's first_frame): the frames "
         "are first_frame ... first_frame + frame_count - 1"
     )
+    method_reason: str | None = Field(
+        default=None,
+        description="render.method 'auto': the method every frame that says 'auto' runs, "
+        "chosen once for the whole job on the first such frame (so an animation never "
+        "switches methods between frames), and why (the cost model's prediction, as "
+        "POST /v1/render/check's method_reason); null when no frame says 'auto'",
+    )
     counts: FrameCounts
     progress: float = Field(description="done frames / frame_count, from 0 to 1")
     eta_s: float | None = Field(

@@ -56,7 +56,7 @@ from ..render.scene import Scene
 from ..render.spec import KernelSpec
 from .backend import Backend, FrameReport, FrameTask, frame_output
 from .meshstore import MESHES_DIR, MeshInfo, MeshInUse, MeshMissing, MeshStore
-from .model import JobDocument, check_frames, merge_patch
+from .model import JobDocument, MethodPin, check_frames, merge_patch
 from .states import (
     JOB_TERMINAL,
     TERMINAL,
@@ -148,6 +148,8 @@ class JobView:
     frames: list[FrameView] = field(default_factory=list)
     #: the number of the first frame: frames are first_frame ... first_frame + frame_count - 1
     first_frame: int = 0
+    #: render.method 'auto': the method the job's frames run and why (model.MethodPin)
+    method_reason: str | None = None
 
 
 @dataclass(frozen=True)
@@ -293,12 +295,15 @@ class JobManager:
         *,
         frames: Sequence[tuple[str, str]] | None = None,
         meshes: Sequence[str] = (),
+        method_reason: str | None = None,
     ) -> tuple[JobView, bool]:
         """The job, and whether it was created now (False: the key was seen with the same
         document). Validates every frame first (model.FrameInvalid, model.FrameFileInvalid),
-        unless ``frames`` gives the caller's own check of them: ``(patch JSON, spec)`` per
-        frame, from :func:`model.check_frames` and :func:`frame_spec` (the HTTP layer has them
-        from its gates), with ``meshes`` the stored files they name; JobConflict when the key
+        render.method 'auto' resolved once for all frames (model.MethodPin), unless ``frames``
+        gives the caller's own check of them: ``(patch JSON, spec)`` per frame, from
+        :func:`model.check_frames`, a MethodPin (its reason: ``method_reason``) and
+        :func:`frame_spec` (the HTTP layer has them from its gates), with ``meshes`` the
+        stored files they name; JobConflict when the key
         was used with another document. The stored files are looked at again, under the lock
         that a deletion of one takes, and recorded with the job (:class:`MeshMissing` if one
         is gone). Only each frame's patch is stored: its scene is built when it is
@@ -310,9 +315,11 @@ class JobManager:
             if seen is not None:
                 return seen, False
         if frames is None:
-            checked = list(check_frames(doc, files=self.meshes.info))
+            pin = MethodPin(doc.scene, self.meshes.points)
+            checked = [pin.apply(f) for f in check_frames(doc, files=self.meshes.info)]
             frames = [(f.patch, frame_spec(f.scene)) for f in checked]
             meshes = sorted({f.file.id for f in checked if f.file is not None})
+            method_reason = pin.reason
         if len(frames) != doc.frame_count:
             raise ValueError(f"{len(frames)} checked frames for a job of {doc.frame_count}")
         with self._lock:
@@ -337,6 +344,7 @@ class JobManager:
                     frames=list(frames),
                     first_frame=doc.first_frame,
                     meshes=meshes,
+                    method_reason=method_reason,
                 )
                 self._store.add_event(job_id, "job", {"state": JobState.queued.value}, now)
             self._changed.notify_all()
@@ -568,6 +576,7 @@ class JobManager:
             eta_s=eta,
             frames=[_frame_view(r) for r in rows],
             first_frame=job.first_frame,
+            method_reason=job.method_reason,
         )
 
     # ------------------------------------------------------------------ changes

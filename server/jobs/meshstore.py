@@ -202,10 +202,14 @@ def resolve_mesh_file(scene: dict[str, Any], storage_root: Path) -> dict[str, An
         return scene
     if not isinstance(ref, str) or not MESH_ID.match(ref):
         raise MeshMissing(str(ref)[:80])
-    points = MeshStore(Path(storage_root) / MESHES_DIR).points(ref)
+    return with_points(scene, MeshStore(Path(storage_root) / MESHES_DIR).points(ref))
+
+
+def with_points(scene: dict[str, Any], points: Points) -> dict[str, Any]:
+    """``scene``, whose mesh names a stored file, with that file's ``points`` read in (see
+    :func:`resolve_mesh_file`)."""
     out = dict(scene)
-    mesh = {k: v for k, v in scene["mesh"].items() if k != FILE_KEY}
-    out["mesh"] = mesh
+    out["mesh"] = {k: v for k, v in scene["mesh"].items() if k != FILE_KEY}
     apply_points(out, points)
     return out
 

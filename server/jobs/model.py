@@ -21,8 +21,9 @@ with ``POST /v1/meshes`` instead of listing vertices: ``"mesh": {"file": "<id>",
 and its per-point radius and strength the section's single numbers (the render route's rule
 for a multipart mesh, render.mesh.apply_points); a per-vertex list in the section is checked
 against the file's point count. A submission reads only each file's record (:mod:`.meshstore`:
-that it exists, its point count and attributes), never its points; the frame's points are
-read when it renders, on the worker.
+that it exists, its point count and attributes), never its points (but once for a job whose
+method is 'auto', when its first such frame names a file: :class:`MethodPin`); the frame's
+points are read when it renders, on the worker.
 
 Every frame is validated at submission, one at a time (:class:`FrameChecker`): the scene's
 sections (mesh, field, camera, render) are validated once, and a frame re-validates only the
@@ -42,14 +43,17 @@ import math
 import typing
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
+from ..render import auto
+from ..render.mesh import Points
+from ..render.prep import prepare_field
 from ..render.scene import Integer, Scene
-from .meshstore import FILE_KEY, MESH_ID, MeshInfo
+from .meshstore import FILE_KEY, MESH_ID, MeshInfo, with_points
 
 #: frames one job may hold (also a service setting, which may only lower it)
 MAX_FRAMES = 100_000
@@ -662,6 +666,59 @@ def check_frames(
     checker = FrameChecker(doc.scene, budget=budget, files=files, first_frame=doc.first_frame)
     for k, patch in enumerate(doc.iter_patches()):
         yield checker.check(k, patch)
+
+
+class MethodPin:
+    """A job's ``render.method: "auto"``, resolved once and run by every frame that says it.
+
+    The first frame whose scene says 'auto' is resolved as a single render would resolve it
+    (render/auto.py ``choose`` on the frame's whole scene: for a stored file, its points are
+    read in, the one read of a file's points a submission makes). Every frame that says
+    'auto' then runs that method, written into its stored patch (:meth:`apply`), so an
+    animation never switches methods between frames (the grid and segment tracing agree to
+    their tolerances, not bit for bit), each frame's limits are checked against what it runs,
+    and the job says what it runs and why (:attr:`reason`). ``points`` reads a stored file's
+    points (MeshStore.points)."""
+
+    def __init__(
+        self, scene: dict[str, Json], points: Callable[[str], Points] | None = None
+    ) -> None:
+        self.scene = scene
+        self.points = points
+        self.choice: auto.Choice | None = None
+
+    @property
+    def reason(self) -> str | None:
+        """What the job's 'auto' runs and why (None when no frame says 'auto')."""
+        return None if self.choice is None else self.choice.reason
+
+    def apply(self, checked: CheckedFrame) -> CheckedFrame:
+        """``checked``, its scene and patch running the job's method where it says 'auto'.
+        :class:`~..render.prep.UnrenderableScene` from the first such frame's field,
+        :class:`~.meshstore.MeshMissing` if its stored file is gone."""
+        scene = checked.scene
+        if scene.render.method != "auto":
+            return checked
+        if self.choice is None:
+            self.choice = self._choose(checked)
+        method = self.choice.method
+        patch = merge_patch(json.loads(checked.patch), {"render": {"method": method}})
+        render = scene.render.model_copy(update={"method": method})
+        return replace(
+            checked,
+            patch=json.dumps(patch, separators=(",", ":")),
+            scene=scene.model_copy(update={"render": render}),
+        )
+
+    def _choose(self, checked: CheckedFrame) -> auto.Choice:
+        scene = checked.scene
+        if checked.file is not None:
+            if self.points is None:
+                raise ValueError("a frame names a stored file and no store was given")
+            doc = merge_patch(self.scene, json.loads(checked.patch))
+            assert isinstance(doc, dict)
+            scene = Scene.model_validate(with_points(doc, self.points(checked.file.id)))
+        return auto.choose(scene, prepare_field(scene))
 
 
 def frame_scenes(doc: JobDocument) -> list[Scene]:

@@ -42,7 +42,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     document         TEXT NOT NULL,
     frame_count      INTEGER NOT NULL,
     last_event       INTEGER NOT NULL DEFAULT 0,
-    first_frame      INTEGER NOT NULL DEFAULT 0
+    first_frame      INTEGER NOT NULL DEFAULT 0,
+    method_reason    TEXT                    -- render.method 'auto': what the frames run, why
 );
 CREATE TABLE IF NOT EXISTS frames (
     job_id           TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
@@ -84,11 +85,14 @@ CREATE INDEX IF NOT EXISTS job_meshes_by_job ON job_meshes (job_id);
 """
 
 #: columns added after the first release, for stores made before them: (table, column, DDL)
-MIGRATIONS = (("jobs", "first_frame", "INTEGER NOT NULL DEFAULT 0"),)
+MIGRATIONS = (
+    ("jobs", "first_frame", "INTEGER NOT NULL DEFAULT 0"),
+    ("jobs", "method_reason", "TEXT"),
+)
 
 _JOB_COLUMNS = (
     "seq, id, name, priority, created_at, started_at, finished_at, cancel_requested, "
-    "idempotency_key, doc_hash, document, frame_count, last_event, first_frame"
+    "idempotency_key, doc_hash, document, frame_count, last_event, first_frame, method_reason"
 )
 _FRAME_COLUMNS = (
     "job_id, frame, state, attempts, failures, error, cancel_requested, dispatches, started_at, "
@@ -128,6 +132,8 @@ class JobRow:
     last_event: int
     #: the number of the job's first frame (its frames are first_frame ... + frame_count - 1)
     first_frame: int = 0
+    #: render.method 'auto': the method the job's frames run and why (model.MethodPin)
+    method_reason: str | None = None
 
 
 @dataclass(frozen=True)
@@ -261,13 +267,15 @@ class JobStore:
         frames: list[tuple[str, str]],
         first_frame: int = 0,
         meshes: Iterable[str] = (),
+        method_reason: str | None = None,
     ) -> None:
         """A new job and its frames (``(patch JSON, spec)`` each, all queued, numbered from
-        ``first_frame``), and the stored mesh files it names."""
+        ``first_frame``), the stored mesh files it names, and what its 'auto' runs and why."""
         with self.tx():
             self._conn.execute(
                 "INSERT INTO jobs (id, name, priority, created_at, idempotency_key, doc_hash, "
-                "document, frame_count, first_frame) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "document, frame_count, first_frame, method_reason) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     job_id,
                     name,
@@ -278,6 +286,7 @@ class JobStore:
                     document,
                     len(frames),
                     first_frame,
+                    method_reason,
                 ),
             )
             self._conn.executemany(

@@ -200,6 +200,30 @@ def test_an_animate_job_renders_its_generated_frames(client: TestClient) -> None
 
 
 # -- validation at submission
+def test_auto_is_chosen_once_for_the_whole_job(client: TestClient) -> None:
+    """render.method 'auto' in a job runs one method on every frame, chosen on the first:
+    here segment tracing at 16x12, for a second frame at 32x24 that alone would get the grid
+    (a job of 'auto' was a 500 before: the frame's kernel spec had no 'auto')."""
+    base = scene(**{"render.method": "auto", "camera.width": 16, "camera.height": 12})
+    big = {"camera": {"width": 32, "height": 24}}
+    alone = client.post("/v1/render/check", json=merge_patch(base, big))
+    assert alone.json()["method"] == "grid", alone.text
+    job = submit(client, {"scene": base, "frames": [{}, big]})
+    assert job["method_reason"].startswith("segment: segment tracing predicted at "), job
+    job = wait_for(client, job["id"], terminal)
+    assert job["state"] == "done", job
+    assert job["method_reason"].startswith("segment: ")
+    for f, patch in zip(job["frames"], [{}, big]):
+        header, got = decode_exr(client.get(f["href"]).content)
+        assert header["isomarch/method"] == "segment"
+        pinned = merge_patch(merge_patch(base, patch), {"render": {"method": "segment"}})
+        ref = channels(client.post("/v1/render", json=pinned).content)
+        for name in got:
+            np.testing.assert_array_equal(got[name], ref[name], err_msg=name)
+    # a job without 'auto' has no reason
+    assert submit(client, job_doc(1))["method_reason"] is None
+
+
 def test_a_bad_frame_is_named_and_nothing_is_queued(client: TestClient) -> None:
     before = client.get("/v1/jobs", params={"limit": 1000}).json()["jobs"]
     doc = job_doc(20)

@@ -282,6 +282,26 @@ def test_a_job_of_stored_files_numbered_from_1001(client: TestClient) -> None:
     assert '"frame": 1001' in events or '"frame":1001' in events
 
 
+def test_auto_in_a_job_of_stored_files_is_chosen_on_the_first_file(client: TestClient) -> None:
+    """A job's 'auto' is resolved on its first frame's whole scene: the stored file's points
+    read in (not the one-vertex stand-in its check uses), and every frame runs that method."""
+    ids = [upload(client, points_ply(n, seed=200 + n)).json()["id"] for n in (400, 30)]
+    scene = _job_scene()
+    scene["render"] = {**scene.get("render", {}), "method": "auto"}
+    doc = {"scene": scene, "frames": [{"mesh": {"file": i}} for i in ids]}
+    r = client.post("/v1/jobs", json=doc)
+    assert r.status_code == 201, r.text
+    reason = r.json()["method_reason"]
+    assert ", 400 vertices," in reason, reason
+    job = _wait_job(client, r.json()["id"])
+    assert job["state"] == "done", job
+    from isomarch.server.render.exr import decode_exr
+
+    method = reason.split(":")[0]
+    for f in job["frames"]:
+        assert decode_exr(client.get(f["href"]).content)[0]["isomarch/method"] == method
+
+
 def test_an_unknown_file_is_a_422_at_its_frame(client: TestClient) -> None:
     known = upload(client, points_ply(20, seed=7)).json()["id"]
     doc = {"first_frame": 1001, "scene": _job_scene(),

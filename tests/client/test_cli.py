@@ -123,6 +123,16 @@ def test_submit_wait_fetch_a_job(server, tmp_path):
     assert gone.exit_code == 1 and "HTTP 404" in gone.output
 
 
+def test_status_says_what_a_jobs_auto_runs(server, tmp_path):
+    doc = _job(1)
+    doc["scene"] = {**SCENE, "render": {**SCENE.get("render", {}), "method": "auto"}}
+    res = run(server, "submit", str(write(tmp_path, doc, "job.json")))
+    assert res.exit_code == 0, res.output
+    shown = run(server, "status", res.output.strip())
+    line = next(ln for ln in shown.output.splitlines() if ln.startswith("method "))
+    assert "segment tracing predicted at" in line, shown.output
+
+
 def test_a_bad_frame_is_named_before_anything_renders(server, tmp_path):
     doc = {"scene": SCENE, "frames": [{}, {}, {"camera": {"width": -4}}]}
     res = run(server, "submit", str(write(tmp_path, doc, "job.json")))

@@ -25,8 +25,10 @@ from isomarch.server.jobs.manager import (
 from isomarch.server.jobs.model import FrameInvalid, JobDocument
 from isomarch.server.jobs.states import FrameState, JobState
 from isomarch.server.jobs.wiring import make_manager
+from isomarch.server.render import auto
 from isomarch.server.render.engine import RenderCancelled, Renderer
 from isomarch.server.render.exr import decode_exr
+from isomarch.server.render.prep import prepare_field
 from isomarch.server.render.scene import Scene
 from isomarch.server.settings import Settings
 
@@ -96,6 +98,24 @@ def test_each_frame_is_the_single_render_of_its_patched_scene(
     assert events[0].type == "job" and events[-1].type == "job"
     assert sorted(e.data["frame"] for e in events if e.type == "frame.done") == [0, 1, 2, 3]
     assert sorted(e.data["frame"] for e in events if e.type == "frame.started") == [0, 1, 2, 3]
+
+
+def test_auto_is_pinned_to_the_first_frames_choice(managers, renderer: Renderer) -> None:
+    """Submitted without the HTTP layer's checks, a job's 'auto' is resolved on its first
+    frame all the same (model.MethodPin) and every frame that says 'auto' runs it; a frame
+    that sets its own method keeps it."""
+    doc = scene()
+    doc["render"] = {"method": "auto"}
+    doc["camera"].update(width=16, height=12)
+    frames = [{}, {"camera": {"width": 32, "height": 24}}, {"render": {"method": "march"}}]
+    m = managers(renderers=[renderer])
+    view, _ = m.submit(JobDocument.model_validate({"scene": doc, "frames": frames}))
+    first = Scene.model_validate(doc)
+    want = auto.choose(first, prepare_field(first))
+    assert view.method_reason == want.reason
+    run_to_end(m, view.id)
+    ran = [m.get(view.id).frames[k].stats["method"] for k in range(3)]
+    assert ran == [want.method, want.method, "march"]
 
 
 def test_frames_after_the_first_reuse_the_built_program(managers) -> None:
