@@ -24,6 +24,8 @@ from isomarch.server.render.scene import Scene
 
 def describe(title: str, frame: Frame) -> None:
     st = frame.stats
+    if "method_reason" in st:
+        print(f"\nauto: {st['method_reason']}")
     print(f"\n{title}: total {st['total_s']:.4f} s  (build {st.get('build_s', 0):.4f}, field "
           f"{st.get('field_s', 0):.4f}, grid prep {st.get('prep_s', 0):.4f}, render "
           f"{st.get('render_s', 0):.4f}; prepared field from the cache: {st['grid_cached']})")
@@ -47,7 +49,7 @@ def describe(title: str, frame: Frame) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("scene", type=Path)
-    ap.add_argument("--method", choices=["grid", "march", "segment"])
+    ap.add_argument("--method", choices=["grid", "march", "segment", "auto"])
     # two flags for one setting: argparse's BooleanOptionalAction reads any flag spelled
     # "--no-..." as False, so "--no-miss" itself would turn the mode off
     ap.add_argument("--no-miss", dest="no_miss", action="store_const", const=True, default=None,
