@@ -135,11 +135,20 @@ FIELD_EDGES = [
 ]
 
 
+@pytest.mark.parametrize("method", ["grid", "auto"])
 @pytest.mark.parametrize(("falloff", "change", "field", "code", "limit"), FIELD_EDGES)
 def test_a_field_past_the_float32_range_is_refused_alike_everywhere(
-    client: TestClient, falloff: str, change: dict, field: str, code: str, limit: float | None
+    client: TestClient,
+    falloff: str,
+    change: dict,
+    field: str,
+    code: str,
+    limit: float | None,
+    method: str,
 ) -> None:
-    doc = scene(**PLAIN, **{"field.falloff": falloff}, **change)
+    """With 'auto' too: a job resolves it on its first such frame's field (model.MethodPin),
+    which must refuse such a field as the estimate does."""
+    doc = scene(**PLAIN, **{"field.falloff": falloff, "render.method": method}, **change)
     check = _refused(client.post("/v1/render/check", json=doc), field, code)
     render = _refused(client.post("/v1/render", json=doc), field, code)
     assert check["limit"] == render["limit"] and check["message"] == render["message"]
@@ -150,6 +159,9 @@ def test_a_field_past_the_float32_range_is_refused_alike_everywhere(
         code,
     )
     assert body["limit"] == check["limit"]
+    first = _refused(client.post("/v1/jobs", json=_job(doc, frames=[{}])), f"frames.0.{field}",
+                     code)
+    assert first["message"].startswith("frame 0: ") and first["limit"] == check["limit"]
     _no_jobs(client)
 
 
