@@ -27,11 +27,11 @@ pytestmark = pytest.mark.browser
 TERMINAL = {"done", "failed", "canceled"}
 
 
-def small_job(n: int = 6, priority: int = 0) -> dict[str, Any]:
+def small_job(n: int = 6, priority: int = 0, method: str = "grid") -> dict[str, Any]:
     """n frames at 64x48 on a coarse grid: milliseconds each."""
     scene = copy.deepcopy(MINIMAL)
     scene["camera"].update(width=64, height=48)
-    scene["render"] = {"grid": {"resolution": 16}}
+    scene["render"] = {"method": method, "grid": {"resolution": 16}}
     return {
         "name": "small turntable",
         "priority": priority,
@@ -123,7 +123,7 @@ def test_thumbnails_appear_as_the_frames_finish_with_a_token(
     base = guarded_server
     with api(base, TOKEN) as c:
         hold = submit(c, long_job())  # runs first: the small job waits behind it
-        small = submit(c, small_job(6, priority=-10))
+        small = submit(c, small_job(6, priority=-10, method="auto"))
         try:
             driver.get(f"{base}/ui")
             # no token yet: the page says it needs one, and lists nothing
@@ -154,6 +154,10 @@ def test_thumbnails_appear_as_the_frames_finish_with_a_token(
                 message="the page never said the job is done",
             )
             assert by_id(driver, "stat-progress").text == "100%"
+            # what the job's 'auto' runs, and why on hover
+            method = c.get(f"/v1/jobs/{small}").json()["method_reason"]
+            assert by_id(driver, "stat-method").text == "auto: " + method.split(":")[0]
+            assert by_id(driver, "stat-method").get_attribute("title") == method
             assert driver.execute_script(
                 "return [...document.querySelectorAll('#grid .tile')]"
                 ".every(t => t.dataset.state === 'done')"

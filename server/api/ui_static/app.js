@@ -252,6 +252,10 @@ function renderJob() {
   $("stat-created").textContent = when(j.timings.created_at);
   $("stat-created").title = new Date(j.timings.created_at * 1000).toString();
   $("stat-priority").textContent = String(j.priority);
+  // render.method "auto": what the job's frames run, the cost model's reason on hover
+  $("stat-method").textContent = j.method_reason ? `auto: ${j.method_reason.split(":")[0]}`
+    : "as set";
+  $("stat-method").title = j.method_reason || "the method each frame's scene sets";
   $("cancel").disabled = TERMINAL.has(j.state) || j.cancel_requested;
   $("retry").disabled = c.failed + c.canceled === 0;
   renderGrid(j);
