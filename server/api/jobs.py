@@ -592,7 +592,6 @@ def _check_frames(
     return out, meshes, pin.reason
 
 
-
 def _mesh_gone(exc: MeshMissing, meshes: dict[str, str]) -> ApiError:
     """A stored file deleted while the job was checked, at the first path naming it."""
     return ApiError(
