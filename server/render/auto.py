@@ -52,10 +52,10 @@ MODEL_FEATURES = ("rays", "terms", "vertices", "resolution")
 #: c0..c4 of log(segment / grid), fitted by bench/bench_auto.py --fit on PoCL, AMD EPYC (2
 #: cores), 2026-12-22: 95 case-size pairs, residual sd 0.335; auto within 1.25x of the faster
 #: method on 85 of them (84 with each case left out of the fit), always-grid on 79. A second
-#: run (at e5df344, bench/results/auto.json) with these constants: 90 of 96, always-grid 87;
-#: its refit (-1.772, 0.217, 0.279, -0.011, -0.13) is close, residual sd 0.289. A third (at
-#: 26c9010, an AMD EPYC of family 26 with Debian's PoCL 3.1): 92 of 96, always-grid 86; refit
-#: (-1.648, 0.165, 0.317, -0.001, -0.044), residual sd 0.322
+#: run with these constants (stop 20, at its commit e5df344 of this code): 90 of 96,
+#: always-grid 87; its refit (-1.772, 0.217, 0.279, -0.011, -0.13), residual sd 0.289. A third
+#: (530d6fb's code, an AMD EPYC of family 26 with Debian's PoCL 3.1; bench/results/auto.json):
+#: 92 of 96, always-grid 86; refit (-1.648, 0.165, 0.317, -0.001, -0.044), residual sd 0.322
 MODEL: tuple[float, ...] = (-1.77, 0.174, 0.274, -0.001, -0.028)
 
 
