@@ -15,7 +15,8 @@ before any kernel runs, from the host's analytic bound (prep.prepare_field) and 
   box over the box's volume, between 1 and the vertex count (every vertex for inverse_square,
   whose support is the whole box), plus NOISE_OCTAVE_TERMS per noise octave;
 - ``vertices``: the vertex count (the bins both methods build);
-- ``resolution``: the grid resolution the frame would get (lattice.grid_resolution).
+- ``resolution``: lattice.grid_resolution on the host's box, before the device tightens it
+  (the frame's own, from the tightened box's footprint, may be a step of the ladder below).
 
 log(segment / grid) = c0 + c1 log rays + c2 log terms + c3 log vertices + c4 log resolution:
 the grid pays its preparation once per frame and few evaluations per ray, segment tracing
@@ -112,8 +113,8 @@ def choose(scene: Scene, prep: FieldPrep) -> Choice:
     reason = (
         f"{method}: segment tracing predicted at {ratio:.2f}x the grid's time "
         f"({f['rays']:.0f} rays, field terms per evaluation about {f['terms']:.3g}, "
-        f"{f['vertices']:.0f} vertices, grid resolution {f['resolution']:.0f}; segment at "
-        f"or below {SEGMENT_MARGIN}x)"
+        f"{f['vertices']:.0f} vertices, grid resolution {f['resolution']:.0f} on the host's "
+        f"untightened box; segment at or below {SEGMENT_MARGIN}x)"
     )
     return Choice(method, ratio, f, reason)
 
