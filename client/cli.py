@@ -335,6 +335,12 @@ def render(
         f"{output}: {len(r.content)} bytes, {r.headers.get('x-isomarch-method', '?')} on "
         f"{r.headers.get('x-isomarch-device', '?')}, {total} s"
     )
+    try:
+        reason = json.loads(r.headers.get("x-isomarch-stats", "{}")).get("method_reason")
+    except (ValueError, AttributeError):
+        reason = None
+    if reason:
+        typer.echo(f"auto: {reason}")
 
 
 @app.command()

@@ -46,6 +46,10 @@ def test_render_writes_the_services_exr(server, tmp_path):
     ch = decode_exr(out.read_bytes())[1]
     assert ch["A"].shape == (24, 32) and ch["A"].max() == 1.0
     assert "bytes" in res.output and "grid" in res.output
+    assert "auto:" not in res.output
+    res = run(server, "render", str(write(tmp_path, SCENE)), "-o", str(out), "--method", "auto")
+    assert res.exit_code == 0, res.output
+    assert "auto: grid: segment tracing predicted at" in res.output, res.output
 
 
 def test_check_prints_the_cost(server, tmp_path):
