@@ -703,11 +703,8 @@ class MethodPin:
             self.choice = self._choose(checked)
         method = self.choice.method
         patch = merge_patch(json.loads(checked.patch), {"render": {"method": method}})
-        render = scene.render.model_copy(update={"method": method})
         return replace(
-            checked,
-            patch=json.dumps(patch, separators=(",", ":")),
-            scene=scene.model_copy(update={"render": render}),
+            checked, patch=json.dumps(patch, separators=(",", ":")), scene=scene.with_method(method)
         )
 
     def _choose(self, checked: CheckedFrame) -> auto.Choice:

@@ -124,8 +124,7 @@ def resolve(scene: Scene, prep: FieldPrep) -> tuple[Scene, Choice]:
     choice = choose(scene, prep)
     if scene.render.method != "auto":
         return scene, choice
-    render = scene.render.model_copy(update={"method": choice.method})
-    return scene.model_copy(update={"render": render}), choice
+    return scene.with_method(choice.method), choice
 
 
 def fit(rows: list[dict[str, float]], ratios: list[float]) -> tuple[float, ...]:

@@ -142,9 +142,7 @@ class Renderer:
     ) -> tuple[P.FieldPrep, GridState | None]:
         """Stages 1-3 only, with the grid method (tests and benchmarks inspect the front)."""
         with self._lock:
-            scene = scene.model_copy(
-                update={"render": scene.render.model_copy(update={"method": "grid"})}
-            )
+            scene = scene.with_method("grid")
             spec = KernelSpec.for_scene(scene)
             built = self.dev.programs.get(spec)
             stats: FrameStats = {}

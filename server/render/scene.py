@@ -362,6 +362,11 @@ class Scene(_Model):
     camera: Camera
     render: RenderSettings = RenderSettings()
 
+    def with_method(self, method: str) -> Scene:
+        """This scene with ``render.method`` set to ``method`` (a copy; the rest shared)."""
+        render = self.render.model_copy(update={"method": method})
+        return self.model_copy(update={"render": render})
+
     @property
     def no_miss(self) -> bool:
         """Whether the grid method runs in the no-miss mode (``grid.no_miss``, 'auto' resolved

@@ -104,8 +104,7 @@ def test_auto_renders_what_its_method_renders(renderer) -> None:
     scene = _cloud(300, 96, 54)
     frame = renderer.render(scene)
     method = frame.stats["method"]
-    explicit = scene.model_copy(update={"render": scene.render.model_copy(
-        update={"method": method})})
+    explicit = scene.with_method(method)
     same = renderer.render(explicit)
     assert "method_reason" not in same.stats
     for name, arr in frame.channels.items():
